@@ -1,0 +1,1 @@
+"""The taichi-remix command line (click), installed as ``taichi_remix.cli``."""

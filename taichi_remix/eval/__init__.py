@@ -1,0 +1,1 @@
+"""Evaluation: trajectory error (ATE), and later mesh and rendering metrics."""

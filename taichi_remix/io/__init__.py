@@ -1,0 +1,1 @@
+"""Sequence readers (one :class:`Frame` type for every layout) and writers (trajectories, PLY)."""

@@ -1,0 +1,1 @@
+"""Procedural RGB-D sequences with exact ground truth."""

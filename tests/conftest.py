@@ -1,0 +1,19 @@
+"""Shared fixtures: the real RGB-D fixtures in ../shared/data and a tiny synthetic sequence."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The folder of real fixtures (Replica office0, 3DMatch Kinect frames) beside the repository."""
+    path = Path(os.environ.get("TAICHI_REMIX_SHARED_DATA", REPO.parent / "shared" / "data"))
+    if not path.is_dir():
+        pytest.skip(f"real fixtures not found at {path} (set TAICHI_REMIX_SHARED_DATA)")
+    return path
