@@ -1,0 +1,55 @@
+"""Click options shared by the commands that read a sequence."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import click
+
+LAYOUT_CHOICES = ("tum", "3dmatch", "7scenes", "replica", "scannet", "generic")
+
+
+def _parse_intrinsics(ctx: click.Context, param: click.Parameter, value: str | None):
+    if value is None:
+        return None
+    try:
+        numbers = tuple(float(x) for x in value.split(","))
+    except ValueError:
+        numbers = ()
+    if len(numbers) != 4:
+        raise click.BadParameter(f"expected fx,fy,cx,cy (four numbers), got '{value}'")
+    return numbers
+
+
+def sequence_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    """--dataset, --intrinsics, --depth-scale, --start, --stride, --max-frames, --tolerance."""
+    options = [
+        click.option("--dataset", type=click.Choice(LAYOUT_CHOICES), default=None,
+                     help="Layout of SEQ (default: detected from its files)."),
+        click.option("--intrinsics", callback=_parse_intrinsics, default=None, metavar="FX,FY,CX,CY",
+                     help="Camera intrinsics in pixels, overriding the sequence's calibration."),
+        click.option("--depth-scale", type=click.FloatRange(min=0, min_open=True), default=None,
+                     help="Depth units per metre in 16-bit images (default per layout: TUM 5000, "
+                          "Replica 6553.5, others 1000)."),
+        click.option("--start", type=click.IntRange(min=0), default=0, show_default=True,
+                     help="First frame to use."),
+        click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="Use every N-th frame."),
+        click.option("--max-frames", type=click.IntRange(min=1), default=None,
+                     help="Use at most this many frames."),
+        click.option("--tolerance", type=click.FloatRange(min=0), default=0.02, show_default=True,
+                     help="Max time difference in seconds when associating TUM colour, depth and poses."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def open_from_options(path: str, dataset: str | None, intrinsics, depth_scale: float | None, start: int,
+                      stride: int, max_frames: int | None, tolerance: float):
+    """Open a sequence with the values of :func:`sequence_options`."""
+    from taichi_remix.io.sequence import open_sequence
+
+    return open_sequence(path, dataset=dataset, intrinsics=intrinsics, depth_scale=depth_scale,
+                         start=start, stride=stride, max_frames=max_frames, tolerance=tolerance)

@@ -1,0 +1,110 @@
+"""The one place that initialises Taichi: arch cpu / cuda / auto, CPU threads, offline kernel cache.
+
+Everything that needs Taichi calls :func:`init_backend` first; nothing else calls ``ti.init``. The arch
+and thread count come from the arguments, else the environment (``TAICHI_REMIX_ARCH``,
+``TAICHI_REMIX_THREADS``), else ``auto`` and every core. Compiled kernels are cached on disk
+(``TAICHI_REMIX_CACHE``, else ``$XDG_CACHE_HOME/taichi-remix/kernels``), so later runs skip compilation.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import UserError, notice
+
+ARCHES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class Backend:
+    """What :func:`init_backend` set up."""
+
+    requested: str
+    """The arch asked for: auto, cpu or cuda."""
+    arch: str
+    """The arch Taichi runs on: cpu or cuda."""
+    threads: int
+    """CPU threads Taichi and torch may use."""
+    cache_dir: Path
+    """Folder of the offline kernel cache."""
+    debug: bool
+    """Taichi debug mode (bounds checks; slow, for tests)."""
+
+
+_backend: Backend | None = None
+
+
+def kernel_cache_dir() -> Path:
+    """The offline kernel cache folder (created on first use)."""
+    if "TAICHI_REMIX_CACHE" in os.environ:
+        return Path(os.environ["TAICHI_REMIX_CACHE"])
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    return base / "taichi-remix" / "kernels"
+
+
+def _requested_threads(threads: int | None) -> int:
+    if threads is None:
+        raw = os.environ.get("TAICHI_REMIX_THREADS")
+        if raw is None:
+            return os.cpu_count() or 1
+        try:
+            threads = int(raw)
+        except ValueError:
+            raise UserError(f"TAICHI_REMIX_THREADS must be a whole number, got '{raw}'") from None
+    if threads < 1:
+        raise UserError(f"thread count must be at least 1, got {threads}")
+    return threads
+
+
+def init_backend(arch: str | None = None, threads: int | None = None, debug: bool = False) -> Backend:
+    """Initialise Taichi (and torch's CPU threads) once for this process.
+
+    Args:
+        arch: ``auto`` (CUDA when there is a device, else CPU with a notice), ``cpu`` or ``cuda``
+            (falls back to CPU with a notice where there is no CUDA device). Default: ``$TAICHI_REMIX_ARCH``
+            or ``auto``.
+        threads: CPU threads. Default: ``$TAICHI_REMIX_THREADS`` or every core.
+        debug: Taichi debug mode (out-of-bounds checks); tests use it.
+
+    Returns:
+        The backend in use. A second call with the same (or default) arguments returns it again.
+
+    Raises:
+        UserError: an unknown arch or a bad thread count.
+        RuntimeError: Taichi was already initialised with other settings.
+    """
+    global _backend
+    requested = (arch or os.environ.get("TAICHI_REMIX_ARCH") or "auto").lower()
+    if requested not in ARCHES:
+        raise UserError(f"unknown arch '{requested}' (choose {', '.join(ARCHES)})")
+    n_threads = _requested_threads(threads)
+    if _backend is not None:
+        same = (requested in (_backend.requested, _backend.arch) and n_threads == _backend.threads
+                and debug == _backend.debug)
+        if not same and (arch is not None or threads is not None or debug):
+            raise RuntimeError(f"Taichi is already initialised as {_backend}; it can be initialised once")
+        return _backend
+
+    import taichi as ti
+    from taichi.lang import impl
+
+    cache_dir = kernel_cache_dir()
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    ti.init(arch=ti.cpu if requested == "cpu" else ti.cuda, cpu_max_num_threads=n_threads, debug=debug,
+            offline_cache=True, offline_cache_file_path=str(cache_dir), log_level=ti.ERROR,
+            default_fp=ti.f32, default_ip=ti.i32)
+    actual = "cuda" if impl.current_cfg().arch == ti.cuda else "cpu"
+    if requested != actual:
+        notice(f"arch={requested}: no CUDA device available, running on the CPU ({n_threads} threads)")
+    import torch
+
+    torch.set_num_threads(n_threads)
+    _backend = Backend(requested, actual, n_threads, cache_dir, debug)
+    return _backend
+
+
+def current_backend() -> Backend | None:
+    """The backend set up by :func:`init_backend`, or None before it ran."""
+    return _backend

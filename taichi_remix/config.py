@@ -1,0 +1,419 @@
+"""Run configuration: dataclasses with a docstring per field, presets, per-dataset YAML, CLI overrides.
+
+Resolution order (later wins): dataclass defaults < preset (``full`` or ``lite``) < the YAML chain of a
+dataset config (each file may name its parent with ``inherit_from``) < ``--set section.key=value``.
+The defaults are the paper's parameters, so the ``full`` preset changes nothing. Packaged configs live
+in ``taichi_remix/configs/``; ``--config`` takes one of their names or a path to a YAML file.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from .errors import UserError
+from .io.atomic import write_text_atomic
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+PRESETS = ("full", "lite")
+
+
+@dataclass
+class TrackingConfig:
+    """Randomized optimization (particle swarm template) against the moving volume."""
+
+    iterations: int = 20
+    """Iterations of the randomized search per frame (N_ro; 11 in lite)."""
+    pst_sizes: tuple[int, ...] = (10240, 3072, 1024)
+    """Particle-swarm-template sizes, cycled by iteration k as pst_sizes[k % len]."""
+    pixel_strides: tuple[int, ...] = (32, 16, 8)
+    """Pixel strides of the frame points scored per iteration, cycled like pst_sizes."""
+    templates_per_size: int = 3
+    """Distinct templates of each size, rotated across iterations."""
+    init_search_size: float = 0.02
+    """Start size of the search per dimension (s_i; metres for translation, quaternion units for rotation)."""
+    scale_coefficient: float = 0.09
+    """s_c in the search-size update s = s_c * f_mean * s_hat + min_search_size."""
+    min_search_size: float = 1e-3
+    """Additive floor of the search size per dimension."""
+    max_advanced: int = 200
+    """At most this many improving particles (template order) form the advanced set."""
+    constant_velocity: bool = False
+    """Start each frame from the constant-velocity prediction instead of the previous pose."""
+    min_valid_points: int = 50
+    """A frame with fewer valid sampled depth points than this is flagged as untracked."""
+    max_fitness: float = 0.5
+    """A frame whose final fitness (mean |TSDF| in truncation units) exceeds this is flagged as lost."""
+
+
+@dataclass
+class MovingVolumeConfig:
+    """The dense window of fine voxels that follows the camera (Algorithm 1)."""
+
+    size: tuple[float, float, float] = (8.0, 8.0, 6.0)
+    """Window extent in metres along x, y, z (14 x 14 x 6 for buildings)."""
+    voxel_size: float = 0.01
+    """Voxel edge in metres (0.02 for buildings)."""
+    trunc_voxels: float = 3.0
+    """Truncation distance in voxels."""
+    max_weight: float = 40.0
+    """Cap on the accumulated integration weight per voxel."""
+    recentre_distance: float = 1.0
+    """Recentre an axis when the camera is farther than this (metres) from the anchor along it (tau_v)."""
+
+
+@dataclass
+class CoarseGridConfig:
+    """The global explicit TSDF + RGB grid at coarse resolution."""
+
+    voxel_size: float = 0.1
+    """Voxel edge in metres (about 200 voxels along the scene: 10-25 cm)."""
+    trunc: float = 0.2
+    """Truncation distance c_trunc in metres."""
+    max_weight: float = 100.0
+    """Cap on the accumulated integration weight per voxel."""
+    keyframe_depth_downsample: int = 4
+    """Keyframe depth is kept at 1/this resolution so frames can be de- and re-integrated after BA."""
+
+
+@dataclass
+class ResidualConfig:
+    """The implicit residual: hash grid + OneBlob encodings and two tiny MLPs."""
+
+    enabled: bool = True
+    """Learn TSDF and colour residuals over the coarse grid (off = the explicit result only)."""
+    trunc: float = 0.05
+    """Truncation distance tr of the residual field in metres."""
+    hash_levels: int = 16
+    """Resolution levels of the hash encoding."""
+    hash_features: int = 2
+    """Features per level."""
+    hash_base_resolution: int = 16
+    """Coarsest grid resolution (cells along the scene bound)."""
+    hash_finest_cell: float = 0.02
+    """Cell size of the finest level in metres."""
+    hash_log2_table_size: int = 16
+    """log2 of entries per level table (16 for rooms up to 21 for buildings)."""
+    oneblob_bins: int = 16
+    """Bins of the OneBlob positional encoding per coordinate."""
+    sdf_hidden: int = 32
+    """Hidden width of the SDF decoder."""
+    geo_features: int = 15
+    """Geometry features passed from the SDF decoder to the colour decoder."""
+    color_hidden: int = 32
+    """Hidden width of the colour decoder."""
+
+
+@dataclass
+class MappingConfig:
+    """Online training of the residual from the keyframe database."""
+
+    keyframe_every: int = 5
+    """Every K-th frame becomes a keyframe."""
+    keyframe_pixel_fraction: float = 0.05
+    """Fraction of a keyframe's valid-depth pixels kept in the database."""
+    map_every: int = 5
+    """Run mapping (and BA) every this many frames (100 in lite)."""
+    iterations: int = 5
+    """Mapping iterations N_m per mapping call (3 in lite)."""
+    warmup_iterations: int = 200
+    """Mapping iterations on the first frame."""
+    rays_per_step: int = 2048
+    """Rays sampled from the keyframe database per iteration."""
+    current_frame_rays: int = 256
+    """Extra rays from the newest frame per iteration."""
+    surface_samples: int = 48
+    """Samples per ray within +-range_d of the observed depth (21 in lite)."""
+    uniform_samples: int = 11
+    """Stratified samples per ray in [near, far]."""
+    range_d: float = 0.15
+    """Half-width in metres of the near-surface sampling band (0.5 for buildings)."""
+    near: float = 0.1
+    """Near bound of the uniform samples in metres."""
+    far: float = 6.0
+    """Far bound of the uniform samples in metres."""
+    lr: float = 0.01
+    """Adam learning rate of the hash grid and decoders."""
+    betas: tuple[float, float] = (0.9, 0.99)
+    """Adam betas."""
+    w_rgb: float = 5.0
+    """Weight of the RGB rendering loss."""
+    w_depth: float = 0.1
+    """Weight of the depth rendering loss."""
+    w_sdf: float = 1000.0
+    """Weight of the approximate TSDF loss inside the truncation band."""
+    w_fs: float = 10.0
+    """Weight of the free-space loss in front of the band."""
+    w_smooth: float = 1e-6
+    """Weight of the hash-feature smoothness loss (1e-6 rooms to 1e-3 buildings)."""
+
+
+@dataclass
+class BAConfig:
+    """Residual bundle adjustment of the keyframe poses."""
+
+    mode: Literal["none", "tba", "rba"] = "rba"
+    """none, traditional per-keyframe BA (tba) or the residual pose MLP (rba)."""
+    iterations: int = 5
+    """BA iterations N_b per mapping call."""
+    lr: float = 5e-4
+    """Adam learning rate of the pose MLP (or per-keyframe poses)."""
+    hidden: int = 256
+    """Hidden width of the pose MLP."""
+    layers: int = 3
+    """Hidden layers of the pose MLP."""
+    pose_scale: float = 0.01
+    """Scale of the MLP's 6-D output (0.01 rooms, 1.0 buildings)."""
+    amplification: float = 1.0
+    """Gradient amplification k: the coarse TSDF is clamped to [-k, k] during BA (1 = off, 2 buildings)."""
+
+
+@dataclass
+class SystemConfig:
+    """How the run uses the machine."""
+
+    seed: int = 0
+    """Seed of every random generator (templates, ray sampling, network initialisation)."""
+    deterministic: bool = False
+    """Run mapping in the tracking thread with fixed seeds (reproducible, slower)."""
+    max_lead_frames: int = 30
+    """The tracker never runs more than this many frames ahead of the mapper."""
+    checkpoint_every: int = 50
+    """Write a resumable checkpoint every this many keyframes."""
+
+
+@dataclass
+class Config:
+    """The whole resolved configuration of a run."""
+
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    """Camera tracking."""
+    moving_volume: MovingVolumeConfig = field(default_factory=MovingVolumeConfig)
+    """The moving fine TSDF volume."""
+    coarse: CoarseGridConfig = field(default_factory=CoarseGridConfig)
+    """The global coarse grid."""
+    residual: ResidualConfig = field(default_factory=ResidualConfig)
+    """The residual network."""
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    """Online mapping."""
+    ba: BAConfig = field(default_factory=BAConfig)
+    """Bundle adjustment."""
+    system: SystemConfig = field(default_factory=SystemConfig)
+    """Threads, seeds, checkpoints."""
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass: {field name: the string literal under it}."""
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = nxt.value.value
+    return docs
+
+
+def _sections() -> dict[str, type]:
+    hints = typing.get_type_hints(Config)
+    return {f.name: hints[f.name] for f in dataclasses.fields(Config)}
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return "one of " + "|".join(map(str, typing.get_args(tp)))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {args[0].__name__}"
+        return f"a list of {len(args)} numbers"
+    return tp.__name__
+
+
+def _coerce(value: Any, tp: Any) -> Any:
+    """``value`` converted to type ``tp``; raises TypeError when it does not fit."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        if value not in typing.get_args(tp):
+            raise TypeError
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise TypeError
+        if len(args) == 2 and args[1] is Ellipsis:
+            if not value:
+                raise TypeError
+            return tuple(_coerce(v, args[0]) for v in value)
+        if len(value) != len(args):
+            raise TypeError
+        return tuple(_coerce(v, a) for v, a in zip(value, args))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise TypeError
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise TypeError
+        return value
+    raise TypeError
+
+
+def _apply(cfg: Config, section: str, key: str, value: Any, source: str) -> None:
+    sections = _sections()
+    if section not in sections:
+        raise UserError(f"unknown config section '{section}' ({source}); sections: {', '.join(sections)}")
+    sub = getattr(cfg, section)
+    hints = typing.get_type_hints(type(sub))
+    if key not in hints:
+        raise UserError(f"unknown config key '{section}.{key}' ({source}); keys of {section}: "
+                        f"{', '.join(hints)}")
+    try:
+        setattr(sub, key, _coerce(value, hints[key]))
+    except TypeError:
+        raise UserError(f"config key '{section}.{key}' expects {_type_name(hints[key])}, got "
+                        f"{type(value).__name__} {value!r} ({source})") from None
+
+
+def _apply_mapping(cfg: Config, data: Any, source: str) -> None:
+    if not isinstance(data, dict):
+        raise UserError(f"a config file must map sections to keys, got {type(data).__name__}", path=source)
+    for section, values in data.items():
+        if section == "inherit_from":
+            continue
+        if not isinstance(values, dict):
+            raise UserError(f"section '{section}' must map keys to values, got {values!r}", path=source)
+        for key, value in values.items():
+            _apply(cfg, str(section), str(key), value, source)
+
+
+def resolve_config_path(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
+    """A config file from a path (absolute, or relative to ``relative_to``) or a packaged config name."""
+    candidates = [Path(name_or_path)]
+    if relative_to is not None:
+        candidates.insert(0, relative_to / name_or_path)
+    for p in candidates:
+        if p.is_file():
+            return p
+    packaged = CONFIG_DIR / f"{name_or_path}.yaml"
+    if packaged.is_file():
+        return packaged
+    names = ", ".join(sorted(available_configs()))
+    raise UserError(f"config '{name_or_path}' is neither a file nor a packaged config ({names})")
+
+
+def available_configs() -> list[str]:
+    """Names of the packaged configs (presets and datasets)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def _load_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"line {mark.line + 1}: " if mark else ""
+        raise UserError(f"{where}not valid YAML ({getattr(e, 'problem', e)})", path=path) from None
+    return {} if data is None else data
+
+
+def _chain(path: Path) -> list[tuple[Path, dict]]:
+    """[(file, data)] from the root ancestor down to ``path``, following ``inherit_from``."""
+    chain: list[tuple[Path, dict]] = []
+    seen: set[Path] = set()
+    while True:
+        resolved = path.resolve()
+        if resolved in seen:
+            raise UserError("inherit_from forms a cycle", path=path)
+        seen.add(resolved)
+        data = _load_yaml(path)
+        if not isinstance(data, dict):
+            raise UserError(f"a config file must be a mapping, got {type(data).__name__}", path=path)
+        chain.insert(0, (path, data))
+        parent = data.get("inherit_from")
+        if parent is None:
+            return chain
+        path = resolve_config_path(str(parent), relative_to=path.parent)
+
+
+def _is_preset(path: Path) -> bool:
+    return path.parent.resolve() == CONFIG_DIR.resolve() and path.stem in PRESETS
+
+
+def load_config(preset: str | None = None, config: str | Path | None = None,
+                overrides: typing.Sequence[str] = ()) -> Config:
+    """Resolve a run's configuration.
+
+    Args:
+        preset: ``full`` or ``lite``; replaces the preset a config file inherits from. Default: the one
+            the config file names, else ``full``.
+        config: a packaged config name (e.g. ``replica``) or a YAML file path.
+        overrides: ``section.key=value`` strings; values are parsed as YAML (``20``, ``0.5``, ``[8, 8, 6]``).
+
+    Raises:
+        UserError: an unknown preset, file, section or key, or a value of the wrong type (one line).
+    """
+    if preset is not None and preset not in PRESETS:
+        raise UserError(f"unknown preset '{preset}' (choose {' or '.join(PRESETS)})")
+    chain = _chain(resolve_config_path(config)) if config is not None else []
+    if preset is not None or not chain or not _is_preset(chain[0][0]):
+        base = _chain(resolve_config_path(preset or "full"))
+        chain = base + [(p, d) for p, d in chain if not _is_preset(p)]
+    cfg = Config()
+    for path, data in chain:
+        _apply_mapping(cfg, data, str(path))
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or not name:
+            raise UserError(f"--set expects section.key=value, got '{item}'")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            raise UserError(f"--set {key}: value '{raw}' is not valid YAML") from None
+        _apply(cfg, section, name, value, f"--set {item}")
+    return cfg
+
+
+def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """The config as plain YAML-able data (tuples become lists)."""
+    def plain(v: Any) -> Any:
+        return list(v) if isinstance(v, tuple) else v
+    return {s: {k: plain(v) for k, v in dataclasses.asdict(getattr(cfg, s)).items()} for s in _sections()}
+
+
+def format_config(cfg: Config, header: str = "") -> str:
+    """The config as YAML with each field's docstring as a comment; loads back to the same config."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    for section, values in config_to_dict(cfg).items():
+        docs = field_docs(type(getattr(cfg, section)))
+        lines.append(f"{section}:")
+        for key, value in values.items():
+            lines.append(f"  # {docs.get(key, '')}")
+            dumped = yaml.safe_dump({key: value}, default_flow_style=True, width=1000).strip()[1:-1]
+            lines.append(f"  {dumped}")
+    return "\n".join(lines) + "\n"
+
+
+def write_config(cfg: Config, path: str | Path, header: str = "") -> None:
+    """Write the resolved config (with field docs as comments) to ``path`` atomically."""
+    write_text_atomic(path, format_config(cfg, header))

@@ -1,0 +1,1 @@
+# The paper's parameters (RemixFusion, section 5 and the appendix): the dataclass defaults.

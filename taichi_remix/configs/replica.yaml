@@ -1,0 +1,8 @@
+# Replica (NICE-SLAM renders): room scale, noise-free depth. Paper appendix: s_i = 0.02, s_c = 0.09, 1 cm.
+inherit_from: full
+tracking:
+  init_search_size: 0.02
+  scale_coefficient: 0.09
+moving_volume:
+  size: [8.0, 8.0, 6.0]
+  voxel_size: 0.01

@@ -1,0 +1,7 @@
+# ScanNet: room scale, noisy depth and motion blur. Paper appendix: s_i = 0.09, s_c = 0.5, 4 cm.
+inherit_from: full
+tracking:
+  init_search_size: 0.09
+  scale_coefficient: 0.5
+moving_volume:
+  voxel_size: 0.04
