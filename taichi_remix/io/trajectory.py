@@ -9,25 +9,7 @@ import numpy as np
 from ..errors import UserError
 from ..geometry import is_rigid, pose_to_tum, tum_to_pose
 from .atomic import write_text_atomic
-
-
-def _numeric_rows(path: Path, width: int | None) -> list[tuple[int, list[float]]]:
-    """(line number, numbers) for every non-empty, non-comment line; bad lines raise UserError."""
-    if not path.is_file():
-        raise UserError("trajectory file not found", path=path)
-    rows = []
-    for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        try:
-            values = [float(x) for x in line.replace(",", " ").split()]
-        except ValueError:
-            raise UserError(f"line {lineno}: not a row of numbers: {line[:60]!r}", path=path) from None
-        if width is not None and len(values) != width:
-            raise UserError(f"line {lineno}: expected {width} numbers, got {len(values)}", path=path)
-        rows.append((lineno, values))
-    return rows
+from .textfile import read_number_rows
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -40,7 +22,7 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         UserError: missing file, a malformed line, non-finite numbers or a zero quaternion.
     """
     path = Path(path)
-    rows = _numeric_rows(path, 8)
+    rows = read_number_rows(path, 8)
     if not rows:
         raise UserError("trajectory file holds no poses", path=path)
     data = np.array([r for _, r in rows], dtype=np.float64)
@@ -71,13 +53,13 @@ def read_matrix_per_line(path: str | Path) -> list[np.ndarray | None]:
     A pose with non-finite numbers is returned as None (the frame has no ground truth).
     """
     path = Path(path)
-    return [_checked_pose(np.array(v).reshape(4, 4), path, lineno) for lineno, v in _numeric_rows(path, 16)]
+    return [_checked_pose(np.array(v).reshape(4, 4), path, lineno) for lineno, v in read_number_rows(path, 16)]
 
 
 def read_matrix_file(path: str | Path, shape: tuple[int, int] = (4, 4)) -> np.ndarray:
     """Read one whitespace-separated matrix of ``shape`` (e.g. a 7-Scenes ``pose.txt`` or a 3x3 K)."""
     path = Path(path)
-    values = [x for _, row in _numeric_rows(path, None) for x in row]
+    values = [x for _, row in read_number_rows(path, None) for x in row]
     if len(values) != shape[0] * shape[1]:
         raise UserError(f"expected a {shape[0]}x{shape[1]} matrix, found {len(values)} numbers", path=path)
     return np.array(values, dtype=np.float64).reshape(shape)
@@ -92,7 +74,7 @@ def read_pose_file(path: str | Path) -> np.ndarray | None:
 def read_open3d_log(path: str | Path) -> list[np.ndarray]:
     """Read an Open3D/Redwood ``.log`` trajectory: per pose a metadata line ``i j k`` and 4 matrix rows."""
     path = Path(path)
-    rows = _numeric_rows(path, None)
+    rows = read_number_rows(path, None)
     if len(rows) % 5:
         raise UserError(f"an Open3D .log has 5 lines per pose, found {len(rows)} lines", path=path)
     poses = []

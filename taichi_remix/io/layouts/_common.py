@@ -16,6 +16,7 @@ from ...errors import UserError
 from ...geometry import Intrinsics
 from ..frame import FrameRecord, Sequence
 from ..images import read_depth
+from ..textfile import read_number_rows
 
 Key = TypeVar("Key", bound=Hashable)
 
@@ -120,26 +121,6 @@ def pair_images(colors: dict[Key, Path], depths: dict[Key, Path],
             raise UserError("depth image without a colour image", path=depths[k])
         pairs.append((k, colors[k], depths[k]))
     return pairs
-
-
-def read_number_rows(path: Path) -> list[tuple[int, list[float]]]:
-    """(line number, numbers) of every non-empty line not starting with '#'.
-
-    Raises:
-        UserError: the file is missing or a line holds something other than numbers.
-    """
-    if not path.is_file():
-        raise UserError("file not found", path=path)
-    rows = []
-    for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        try:
-            rows.append((lineno, [float(x) for x in line.split()]))
-        except ValueError:
-            raise UserError(f"line {lineno}: not a row of numbers: {line[:60]!r}", path=path) from None
-    return rows
 
 
 def read_camera_matrix(path: Path) -> Camera:

@@ -16,7 +16,8 @@ import numpy as np
 from ...errors import UserError, warn
 from ..frame import FrameRecord, Sequence
 from ..trajectory import read_tum
-from ._common import Camera, Options, build_sequence, nearest, read_number_rows
+from ..textfile import read_number_rows
+from ._common import Camera, Options, build_sequence, nearest
 
 NAME = "tum"
 NEEDS = "rgb.txt and depth.txt, or associations.txt"
