@@ -76,15 +76,24 @@ def info(seq: Path, probe_frames: int, **options) -> None:
 @click.option("--height", type=click.IntRange(min=16), default=240, show_default=True)
 @click.option("--noise", type=click.Choice(["none", "kinect"]), default="none", show_default=True,
               help="Depth noise model: exact depth, or Kinect-like noise, quantisation and dropouts.")
-@click.option("--seed", type=int, default=0, show_default=True)
-def synth(out: Path, scene: str, frames: int, width: int, height: int, noise: str, seed: int) -> None:
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--force", is_flag=True, help="Replace OUT if it holds an earlier synthetic sequence.")
+def synth(out: Path, scene: str, frames: int, width: int, height: int, noise: str, seed: int,
+          force: bool) -> None:
     """Write a synthetic RGB-D sequence (TUM layout, exact ground truth) to the new folder OUT."""
+    import shutil
+
     from tqdm import tqdm
 
     from taichi_remix.synth import SCENES, generate
 
     if scene not in SCENES:
         raise click.BadParameter(f"unknown scene '{scene}' (choose {', '.join(SCENES)})", param_hint="--scene")
+    if force and out.is_dir() and any(out.iterdir()):
+        if not (out / "scene.json").is_file():
+            raise UserError("--force replaces only an earlier synthetic sequence (no scene.json here)",
+                            path=out)
+        shutil.rmtree(out)
     with tqdm(total=frames, unit="frame", desc=f"synth {scene}", file=sys.stderr, leave=False) as bar:
         generate(out, scene=scene, frames=frames, width=width, height=height, noise=noise, seed=seed,
                  progress=lambda i: bar.update(1))
