@@ -1,0 +1,1 @@
+"""Sparse TSDF volumes in Taichi fields: layout, integration, queries, ray casting, meshes."""

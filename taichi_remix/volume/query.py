@@ -1,0 +1,158 @@
+"""Batched trilinear queries of a volume's TSDF and RGB with their spatial gradients, for torch.
+
+:func:`query` takes and returns torch tensors without copies (they are passed to the Taichi kernel as
+ndarray arguments) and is differentiable with respect to the points through :class:`TrilinearQuery`:
+the kernel computes the analytic gradient of the trilinear interpolant in the forward pass and the
+backward pass multiplies it with the incoming gradient. A point is valid when all 8 surrounding voxels
+are observed (weight > 0); invalid points return TSDF 1, colour 0 and zero gradient.
+"""
+
+import functools
+
+import taichi as ti
+import torch
+
+from .layout import BLOCK
+from .sparse import SparseVolume
+
+
+@ti.func
+def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.template()):
+    """(valid, tsdf, d tsdf / dx [3], rgb [3], d rgb / dx [3x3]) at world point ``x`` (vector of ``real``).
+
+    Colour and its Jacobian are computed only when ``with_color`` (and the volume has colour).
+    """
+    g = x / vol.voxel_size
+    base = ti.floor(g, ti.i32)
+    f = g - base
+    valid = 1
+    tsdf = ti.cast(0.0, real)
+    grad = ti.Vector.zero(real, 3)
+    rgb = ti.Vector.zero(real, 3)
+    jac = ti.Matrix.zero(real, 3, 3)
+    for c in ti.static(range(8)):
+        off = ti.Vector([(c >> 2) & 1, (c >> 1) & 1, c & 1])
+        voxel = base + off
+        if vol.is_observed(voxel):
+            s = vol.slot(voxel)
+            wa = ti.Vector([f[a] if off[a] else 1.0 - f[a] for a in ti.static(range(3))])
+            sgn = ti.Vector([1.0 if off[a] else -1.0 for a in ti.static(range(3))])
+            w = wa[0] * wa[1] * wa[2]
+            dw = ti.Vector([sgn[0] * wa[1] * wa[2], sgn[1] * wa[0] * wa[2], sgn[2] * wa[0] * wa[1]])
+            dw /= vol.voxel_size
+            value = ti.cast(vol.fields.tsdf[s], real)
+            tsdf += w * value
+            grad += dw * value
+            if ti.static(vol.with_color and with_color):
+                col = ti.cast(vol.fields.color[s], real)
+                rgb += w * col
+                jac += col.outer_product(dw)
+        else:
+            valid = 0
+    if not valid:
+        tsdf = 1.0
+        grad = ti.Vector.zero(real, 3)
+        rgb = ti.Vector.zero(real, 3)
+        jac = ti.Matrix.zero(real, 3, 3)
+    return valid, tsdf, grad, rgb, jac
+
+
+@functools.cache
+def _query_kernel(real):
+    @ti.kernel
+    def kernel(vol: ti.template(), points: ti.types.ndarray(), tsdf: ti.types.ndarray(),
+               grad: ti.types.ndarray(), rgb: ti.types.ndarray(), jac: ti.types.ndarray(),
+               valid: ti.types.ndarray()):
+        for i in range(points.shape[0]):
+            x = ti.Vector([points[i, 0], points[i, 1], points[i, 2]], dt=real)
+            ok, t, g, c, J = trilinear(vol, x, real, True)
+            valid[i] = ok
+            tsdf[i] = t
+            for a in ti.static(range(3)):
+                grad[i, a] = g[a]
+                if ti.static(vol.with_color):
+                    rgb[i, a] = c[a]
+                    for b in ti.static(range(3)):
+                        jac[i, a, b] = J[a, b]
+    return kernel
+
+
+_REAL = {torch.float32: ti.f32, torch.float64: ti.f64}
+
+
+def query_with_gradients(vol: SparseVolume, points: torch.Tensor):
+    """Raw trilinear query: (tsdf [N], grad [N, 3], rgb [N, 3] | None, jac [N, 3, 3] | None, valid [N] bool).
+
+    Args:
+        vol: the volume.
+        points: [N, 3] float32 or float64 world metres, contiguous, on the volume's device.
+    """
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be [N, 3], got {tuple(points.shape)}")
+    if points.dtype not in _REAL:
+        raise ValueError(f"points must be float32 or float64, got {points.dtype}")
+    points = points.detach().contiguous()
+    n, opts = points.shape[0], {"dtype": points.dtype, "device": points.device}
+    tsdf = torch.empty(n, **opts)
+    grad = torch.empty(n, 3, **opts)
+    rgb = torch.empty(n, 3, **opts) if vol.with_color else torch.empty(1, 3, **opts)
+    jac = torch.empty(n, 3, 3, **opts) if vol.with_color else torch.empty(1, 3, 3, **opts)
+    valid = torch.empty(n, dtype=torch.int32, device=points.device)
+    if n:
+        _query_kernel(_REAL[points.dtype])(vol, points, tsdf, grad, rgb, jac, valid)
+    if not vol.with_color:
+        rgb = jac = None
+    return tsdf, grad, rgb, jac, valid.bool()
+
+
+class TrilinearQuery(torch.autograd.Function):
+    """tsdf, rgb, valid = TrilinearQuery.apply(points, vol); differentiable in ``points``."""
+
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, vol: SparseVolume):  # type: ignore[override]
+        tsdf, grad, rgb, jac, valid = query_with_gradients(vol, points)
+        ctx.save_for_backward(grad, jac if jac is not None else grad.new_zeros(0))
+        ctx.mark_non_differentiable(valid)
+        if rgb is None:
+            rgb = points.new_zeros(points.shape[0], 3)
+        return tsdf, rgb, valid
+
+    @staticmethod
+    def backward(ctx, g_tsdf, g_rgb, g_valid):  # type: ignore[override]
+        grad, jac = ctx.saved_tensors
+        g_points = g_tsdf[:, None] * grad
+        if g_rgb is not None and jac.numel():
+            g_points = g_points + torch.einsum("nc,ncd->nd", g_rgb, jac)
+        return g_points, None
+
+
+def query(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Trilinear TSDF [N] (truncation units), RGB [N, 3] and validity [N] at world ``points`` [N, 3].
+
+    Differentiable with respect to ``points`` (float32 or float64 torch tensor on the volume's device).
+    """
+    return TrilinearQuery.apply(points, vol)
+
+
+@ti.kernel
+def _nearest_kernel(vol: ti.template(), points: ti.types.ndarray(), tsdf: ti.types.ndarray(),
+                    valid: ti.types.ndarray()):
+    for i in range(points.shape[0]):
+        x = ti.Vector([points[i, 0], points[i, 1], points[i, 2]], dt=ti.f32)
+        voxel = ti.round(x / vol.voxel_size, ti.i32)
+        ok = vol.is_observed(voxel)
+        valid[i] = ok
+        tsdf[i] = vol.fields.tsdf[vol.slot(voxel)] if ok else 1.0
+
+
+def nearest(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """TSDF [N] of the voxel nearest each point and its validity [N] (the tracker's cheap lookup)."""
+    points = points.detach().to(torch.float32).contiguous()
+    tsdf = torch.empty(points.shape[0], dtype=torch.float32, device=points.device)
+    valid = torch.empty(points.shape[0], dtype=torch.int32, device=points.device)
+    if points.shape[0]:
+        _nearest_kernel(vol, points, tsdf, valid)
+    return tsdf, valid.bool()
+
+
+__all__ = ["BLOCK", "TrilinearQuery", "nearest", "query", "query_with_gradients", "trilinear"]

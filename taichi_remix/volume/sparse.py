@@ -1,0 +1,291 @@
+"""A sparse TSDF (+ RGB) volume in Taichi fields, allocated only near observed surfaces.
+
+One type serves the global coarse grid, the fine fusion volume and the moving volume: they differ in
+voxel size, truncation, weight cap and in their *window*, the box of world blocks the volume may hold.
+A static volume's window is its whole ring (e.g. +-819 m for 10 cm voxels); the moving volume's window
+follows the camera (:mod:`.moving`).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from .layout import BLOCK, BLOCK_VOXELS, allocate_fields, ring_size_for
+
+# Blocks one frame may touch; a 640x480 frame at 1 cm touches well under 20 000.
+MAX_TOUCHED_BLOCKS = 1 << 18
+
+
+@dataclass(frozen=True)
+class BlockData:
+    """A copy of a volume's allocated blocks in numpy (for meshes, checkpoints and comparisons)."""
+
+    coords: np.ndarray
+    """[B, 3] int32 world block coordinates (voxel ``coords * 8 + (i, j, k)``), sorted."""
+    tsdf: np.ndarray
+    """[B, 8, 8, 8] float32."""
+    weight: np.ndarray
+    """[B, 8, 8, 8] float32 (0 = unobserved)."""
+    color: np.ndarray | None
+    """[B, 8, 8, 8, 3] float32 in [0, 1], or None for a geometry-only volume."""
+
+
+@dataclass(frozen=True)
+class MemoryUse:
+    """Memory of a volume's allocated blocks."""
+
+    blocks: int
+    """Allocated (active) blocks."""
+    bytes: int
+    """Bytes of voxel data in those blocks."""
+
+
+@ti.data_oriented
+class SparseVolume:
+    """A sparse TSDF volume of 8^3-voxel blocks under a pointer hierarchy.
+
+    Args:
+        voxel_size: voxel edge in metres; voxel ``i`` sits at world position ``i * voxel_size``.
+        trunc: truncation distance in metres; stored TSDF values are in units of it, in [-1, 1].
+        max_weight: cap on the per-voxel weight (the running average keeps adapting beyond it);
+            ``inf`` for exact de-integration.
+        extent: metres per axis the ring must address (the window size for a moving volume; the
+            default addresses at least +-500 m).
+        with_color: also fuse RGB (only inside the truncation band).
+    """
+
+    def __init__(self, voxel_size: float, trunc: float, max_weight: float = math.inf,
+                 extent: tuple[float, float, float] | None = None, with_color: bool = True):
+        if voxel_size <= 0 or trunc <= 0:
+            raise ValueError(f"voxel_size and trunc must be positive, got {voxel_size}, {trunc}")
+        self.voxel_size = float(voxel_size)
+        self.trunc = float(trunc)
+        self.max_weight = float(max_weight)
+        self.block_size = self.voxel_size * BLOCK
+        extent = extent or (1000.0, 1000.0, 1000.0)
+        window = [math.ceil(e / self.block_size) + 1 for e in extent]
+        self.ring_blocks = ring_size_for(max(window))
+        self.fields = allocate_fields(self.ring_blocks, with_color)
+        self.with_color = with_color
+        self.window_blocks = tuple(min(w, self.ring_blocks) for w in window)
+        self._window_lo = ti.Vector.field(3, ti.i32, shape=())
+        self._window_size = ti.Vector.field(3, ti.i32, shape=())
+        self._window_size[None] = self.window_blocks
+        self.set_window_lo(tuple(-(w // 2) for w in self.window_blocks))
+        self._touched = ti.Vector.field(3, ti.i32, shape=MAX_TOUCHED_BLOCKS)
+        self._n_touched = ti.field(ti.i32, shape=())
+        self._frame_id = 0
+        self._voxel_bytes = 8 + (16 if with_color else 0)
+
+    # ----- window -----------------------------------------------------------------------------------
+    @property
+    def window_lo(self) -> tuple[int, int, int]:
+        """Lowest world block coordinate of the window, per axis."""
+        return tuple(int(v) for v in self._window_lo[None])
+
+    def set_window_lo(self, lo: tuple[int, int, int]) -> None:
+        """Move the window's lower corner (callers must first free blocks that leave it)."""
+        self._window_lo[None] = [int(v) for v in lo]
+
+    def window_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """World-space (min, max) corners of the window in metres."""
+        lo = np.array(self.window_lo) * self.block_size
+        return lo, lo + np.array(self.window_blocks) * self.block_size
+
+    @ti.func
+    def in_window(self, block):
+        rel = block - self._window_lo[None]
+        return (rel >= 0).all() and (rel < self._window_size[None]).all()
+
+    @ti.func
+    def slot(self, voxel):
+        """Field index of world voxel index ``voxel`` (ring addressing)."""
+        n = self.fields.ring_blocks * BLOCK
+        return ti.Vector([voxel[0] % n, voxel[1] % n, voxel[2] % n])
+
+    @ti.func
+    def block_of(self, voxel):
+        return ti.Vector([ti.floor(voxel[0] / BLOCK, ti.i32), ti.floor(voxel[1] / BLOCK, ti.i32),
+                          ti.floor(voxel[2] / BLOCK, ti.i32)])
+
+    @ti.func
+    def is_observed(self, voxel) -> ti.i32:
+        """Whether world voxel ``voxel`` lies in the window, in an allocated block, with weight > 0."""
+        ok = 0
+        if self.in_window(self.block_of(voxel)):
+            s = self.slot(voxel)
+            if ti.is_active(self.fields.block_snode, s // BLOCK):
+                if self.fields.weight[s] > 0:
+                    ok = 1
+        return ok
+
+    # ----- integration ------------------------------------------------------------------------------
+    def integrate(self, depth, rgb, intrinsics, pose: np.ndarray, sign: int = 1) -> int:
+        """Fuse (``sign=1``) or de-integrate (``sign=-1``) one frame.
+
+        Args:
+            depth: [H, W] float32 metres (0 = missing), numpy or a contiguous torch tensor.
+            rgb: [H, W, 3] uint8 (ignored by a geometry-only volume), numpy or torch.
+            intrinsics: :class:`~taichi_remix.geometry.Intrinsics` of ``depth``.
+            pose: 4x4 camera-to-world.
+            sign: +1 to integrate, -1 to remove a frame integrated earlier with the same inputs.
+
+        Returns:
+            The number of blocks the frame touched.
+        """
+        if depth.shape != (intrinsics.height, intrinsics.width):
+            raise ValueError(f"depth is {tuple(depth.shape)}, intrinsics say "
+                             f"{intrinsics.height}x{intrinsics.width}")
+        if self.with_color and tuple(rgb.shape) != (intrinsics.height, intrinsics.width, 3):
+            raise ValueError(f"rgb is {tuple(rgb.shape)}, expected {(intrinsics.height, intrinsics.width, 3)}")
+        pose32 = np.ascontiguousarray(pose, dtype=np.float32)
+        self._frame_id += 1
+        self._n_touched[None] = 0
+        k = (float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy))
+        self._touch_blocks(depth, pose32, *k, self._frame_id, 1 if sign > 0 else 0)
+        n = int(self._n_touched[None])
+        if n > MAX_TOUCHED_BLOCKS:
+            raise RuntimeError(f"a frame touched {n} blocks, more than the {MAX_TOUCHED_BLOCKS} supported")
+        if self.with_color:
+            self._update_voxels(depth, rgb, pose32, *k, n, float(sign))
+        else:
+            self._update_voxels(depth, depth, pose32, *k, n, float(sign))
+        return n
+
+    @ti.kernel
+    def _touch_blocks(self, depth: ti.types.ndarray(), pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32,
+                      cx: ti.f32, cy: ti.f32, frame_id: ti.i32, allocate: ti.i32):
+        """List (once each) the window blocks within the truncation band of the frame's depth."""
+        R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
+        t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
+        step = ti.min(self.block_size * 0.5, self.trunc)
+        n_steps = ti.cast(ti.ceil(2.0 * self.trunc / step), ti.i32)
+        for v, u in ti.ndrange(depth.shape[0], depth.shape[1]):
+            d = depth[v, u]
+            if d > 0:
+                ray = ti.Vector([(u - cx) / fx, (v - cy) / fy, 1.0])
+                for s in range(n_steps + 1):
+                    z = d - self.trunc + s * (2.0 * self.trunc / n_steps)
+                    if z > 0:
+                        p = R @ (ray * z) + t
+                        voxel = ti.floor(p / self.voxel_size, ti.i32)
+                        block = self.block_of(voxel)
+                        if self.in_window(block):
+                            bslot = self.slot(voxel) // BLOCK
+                            # De-integration visits only blocks that exist: reading stamp of an
+                            # inactive block would not allocate, but atomic_max would.
+                            if allocate or ti.is_active(self.fields.block_snode, bslot):
+                                old = ti.atomic_max(self.fields.stamp[bslot], frame_id)
+                                if old != frame_id:
+                                    k = ti.atomic_add(self._n_touched[None], 1)
+                                    if k < MAX_TOUCHED_BLOCKS:
+                                        self._touched[k] = block
+
+    @ti.kernel
+    def _update_voxels(self, depth: ti.types.ndarray(), rgb: ti.types.ndarray(), pose: ti.types.ndarray(),
+                       fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, n_blocks: ti.i32, sign: ti.f32):
+        """Project every voxel of the touched blocks into the frame and update its running average."""
+        R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
+        t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
+        height, width = depth.shape[0], depth.shape[1]
+        for k, i in ti.ndrange(n_blocks, BLOCK_VOXELS):
+            local = ti.Vector([i // (BLOCK * BLOCK), (i // BLOCK) % BLOCK, i % BLOCK])
+            voxel = self._touched[k] * BLOCK + local
+            p = R.transpose() @ (voxel * self.voxel_size - t)
+            if p.z > 1e-6:
+                u = ti.cast(ti.round(fx * p.x / p.z + cx), ti.i32)
+                v = ti.cast(ti.round(fy * p.y / p.z + cy), ti.i32)
+                if 0 <= u < width and 0 <= v < height:
+                    d = depth[v, u]
+                    sdf = d - p.z
+                    if d > 0 and sdf >= -self.trunc:
+                        obs = ti.min(1.0, sdf / self.trunc)
+                        s = self.slot(voxel)
+                        self._fuse(s, obs, sign)
+                        if ti.static(self.with_color):
+                            if ti.abs(sdf) < self.trunc:
+                                c = ti.Vector([rgb[v, u, 0], rgb[v, u, 1], rgb[v, u, 2]]) / 255.0
+                                self._fuse_color(s, c, sign)
+
+    @ti.func
+    def _fuse(self, s, obs, sign):
+        w = self.fields.weight[s]
+        if sign > 0:
+            self.fields.tsdf[s] = (self.fields.tsdf[s] * w + obs) / (w + 1.0)
+            self.fields.weight[s] = ti.min(w + 1.0, self.max_weight)
+        elif w > 1.0:
+            self.fields.tsdf[s] = (self.fields.tsdf[s] * w - obs) / (w - 1.0)
+            self.fields.weight[s] = w - 1.0
+        else:
+            self.fields.tsdf[s] = 1.0
+            self.fields.weight[s] = 0.0
+
+    @ti.func
+    def _fuse_color(self, s, c, sign):
+        w = self.fields.color_weight[s]
+        if sign > 0:
+            self.fields.color[s] = (self.fields.color[s] * w + c) / (w + 1.0)
+            self.fields.color_weight[s] = ti.min(w + 1.0, self.max_weight)
+        elif w > 1.0:
+            self.fields.color[s] = (self.fields.color[s] * w - c) / (w - 1.0)
+            self.fields.color_weight[s] = w - 1.0
+        else:
+            self.fields.color[s] = ti.Vector([0.0, 0.0, 0.0])
+            self.fields.color_weight[s] = 0.0
+
+    # ----- bookkeeping ------------------------------------------------------------------------------
+    @ti.kernel
+    def _count_blocks(self) -> ti.i32:
+        n = 0
+        for _ in ti.grouped(self.fields.block_snode):
+            n += 1
+        return n
+
+    def memory(self) -> MemoryUse:
+        """Allocated blocks and the bytes of voxel data they hold."""
+        n = int(self._count_blocks())
+        return MemoryUse(n, n * BLOCK_VOXELS * self._voxel_bytes)
+
+    @ti.kernel
+    def _list_blocks(self, coords: ti.types.ndarray()) -> ti.i32:
+        n = 0
+        lo = self._window_lo[None]
+        for b in ti.grouped(self.fields.block_snode):
+            k = ti.atomic_add(n, 1)
+            if k < coords.shape[0]:
+                world = lo + (b - lo) % self.fields.ring_blocks  # the window's block in this ring slot
+                for a in ti.static(range(3)):
+                    coords[k, a] = world[a]
+        return n
+
+    @ti.kernel
+    def _copy_blocks(self, coords: ti.types.ndarray(), tsdf: ti.types.ndarray(), weight: ti.types.ndarray(),
+                     color: ti.types.ndarray()):
+        for k, i, j, l in ti.ndrange(coords.shape[0], BLOCK, BLOCK, BLOCK):
+            voxel = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]]) * BLOCK + ti.Vector([i, j, l])
+            s = self.slot(voxel)
+            tsdf[k, i, j, l] = self.fields.tsdf[s]
+            weight[k, i, j, l] = self.fields.weight[s]
+            if ti.static(self.with_color):
+                for a in ti.static(range(3)):
+                    color[k, i, j, l, a] = self.fields.color[s][a]
+
+    def export_blocks(self) -> BlockData:
+        """Copy every allocated block to numpy, sorted by world block coordinate."""
+        n = int(self._count_blocks())
+        coords = np.zeros((n, 3), np.int32)
+        if n:
+            self._list_blocks(coords)
+        coords = coords[np.lexsort(coords.T[::-1])]
+        tsdf = np.zeros((n, BLOCK, BLOCK, BLOCK), np.float32)
+        weight = np.zeros_like(tsdf)
+        color = np.zeros((n if self.with_color else 1, BLOCK, BLOCK, BLOCK, 3), np.float32)
+        if n:
+            self._copy_blocks(coords, tsdf, weight, color)
+        return BlockData(coords, tsdf, weight, color if self.with_color else None)
+
+    def clear(self) -> None:
+        """Free every block."""
+        self.fields.root_snode.deactivate_all()
