@@ -12,6 +12,7 @@ import ast
 import dataclasses
 import functools
 import inspect
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,8 +79,8 @@ class CoarseGridConfig:
     """Voxel edge in metres (about 200 voxels along the scene: 10-25 cm)."""
     trunc: float = 0.2
     """Truncation distance c_trunc in metres."""
-    max_weight: float = 100.0
-    """Cap on the accumulated integration weight per voxel."""
+    max_weight: float = math.inf
+    """Cap on the accumulated weight per voxel (.inf keeps re-fusing corrected frames exact)."""
     keyframe_depth_downsample: int = 4
     """Keyframe depth is kept at 1/this resolution so frames can be de- and re-integrated after BA."""
 

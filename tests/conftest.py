@@ -17,3 +17,13 @@ def shared_data() -> Path:
     if not path.is_dir():
         pytest.skip(f"real fixtures not found at {path} (set TAICHI_REMIX_SHARED_DATA)")
     return path
+
+
+@pytest.fixture(scope="session")
+def taichi_backend():
+    """Taichi initialised once for the test session: CPU in debug mode (bounds checks) unless
+    ``TAICHI_REMIX_TEST_ARCH=cuda`` asks for the GPU."""
+    from taichi_remix.backend import init_backend
+
+    arch = os.environ.get("TAICHI_REMIX_TEST_ARCH", "cpu")
+    return init_backend(arch, threads=2, debug=arch == "cpu")

@@ -77,6 +77,7 @@ class SparseVolume:
         self._touched = ti.Vector.field(3, ti.i32, shape=MAX_TOUCHED_BLOCKS)
         self._n_touched = ti.field(ti.i32, shape=())
         self._frame_id = 0
+        self._last_touched = 0
         self._voxel_bytes = 8 + (16 if with_color else 0)
 
     # ----- window -----------------------------------------------------------------------------------
@@ -143,6 +144,7 @@ class SparseVolume:
         pose32 = np.ascontiguousarray(pose, dtype=np.float32)
         self._frame_id += 1
         self._n_touched[None] = 0
+        self._last_touched = 0
         k = (float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy))
         self._touch_blocks(depth, pose32, *k, self._frame_id, 1 if sign > 0 else 0)
         n = int(self._n_touched[None])
@@ -152,7 +154,12 @@ class SparseVolume:
             self._update_voxels(depth, rgb, pose32, *k, n, float(sign))
         else:
             self._update_voxels(depth, depth, pose32, *k, n, float(sign))
+        self._last_touched = n
         return n
+
+    def last_touched(self) -> np.ndarray:
+        """[n, 3] world block coordinates the last :meth:`integrate` call updated."""
+        return self._touched.to_numpy()[: self._last_touched]
 
     @ti.kernel
     def _touch_blocks(self, depth: ti.types.ndarray(), pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32,
@@ -266,8 +273,9 @@ class SparseVolume:
         for k, i, j, l in ti.ndrange(coords.shape[0], BLOCK, BLOCK, BLOCK):
             voxel = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]]) * BLOCK + ti.Vector([i, j, l])
             s = self.slot(voxel)
-            tsdf[k, i, j, l] = self.fields.tsdf[s]
-            weight[k, i, j, l] = self.fields.weight[s]
+            w = self.fields.weight[s]
+            tsdf[k, i, j, l] = self.fields.tsdf[s] if w > 0 else 1.0  # unobserved reads as free space
+            weight[k, i, j, l] = w
             if ti.static(self.with_color):
                 for a in ti.static(range(3)):
                     color[k, i, j, l, a] = self.fields.color[s][a]
