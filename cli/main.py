@@ -13,7 +13,8 @@ import click
 from taichi_remix import __version__
 from taichi_remix.errors import UserError
 
-from .options import open_from_options, sequence_options
+from .fuse import fuse
+from .options import config_options, open_from_options, sequence_options
 
 EXIT_USER_ERROR = 2
 
@@ -49,6 +50,7 @@ def cli(ctx: click.Context, arch: str, threads: int | None) -> None:
     Examples:
       taichi-remix synth demo --frames 60          # write a synthetic TUM-layout sequence
       taichi-remix info demo                        # what a sequence folder holds
+      taichi-remix fuse demo --poses gt --out run   # TSDF fusion at the ground-truth poses
       taichi-remix config --preset lite --set tracking.iterations=8
     """
     ctx.obj = {"arch": arch, "threads": threads}
@@ -101,13 +103,7 @@ def synth(out: Path, scene: str, frames: int, width: int, height: int, noise: st
 
 
 @cli.command()
-@click.option("--preset", type=click.Choice(["full", "lite"]), default=None,
-              help="Preset beneath the config file (default: the one it inherits from, else full).")
-@click.option("--config", "config_file", default=None, metavar="NAME|FILE",
-              help="A packaged dataset config (replica, tum, scannet, 3dmatch, building, synthetic) or a "
-                   "YAML file.")
-@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
-              help="Override one value (repeatable).")
+@config_options
 def config(preset: str | None, config_file: str | None, overrides: tuple[str, ...]) -> None:
     """Print the resolved configuration, each value with its meaning."""
     from taichi_remix.config import format_config, load_config
@@ -125,6 +121,9 @@ def backend(ctx: click.Context) -> None:
 
     b = init_backend(ctx.obj["arch"], ctx.obj["threads"])
     click.echo(f"arch {b.arch} (requested {b.requested}), {b.threads} threads, kernel cache {b.cache_dir}")
+
+
+cli.add_command(fuse)
 
 
 def main() -> None:

@@ -53,3 +53,19 @@ def open_from_options(path: str, dataset: str | None, intrinsics, depth_scale: f
 
     return open_sequence(path, dataset=dataset, intrinsics=intrinsics, depth_scale=depth_scale,
                          start=start, stride=stride, max_frames=max_frames, tolerance=tolerance)
+
+
+def config_options(f: Callable[..., Any]) -> Callable[..., Any]:
+    """--preset, --config, --set."""
+    options = [
+        click.option("--preset", type=click.Choice(["full", "lite"]), default=None,
+                     help="Preset beneath the config file (default: the one it inherits from, else full)."),
+        click.option("--config", "config_file", default=None, metavar="NAME|FILE",
+                     help="A packaged config (replica, tum, scannet, 3dmatch, building, synthetic) or a YAML "
+                          "file (default for fuse: the one for the sequence's layout)."),
+        click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+                     help="Override one config value (repeatable), e.g. --set tracking.iterations=11."),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f

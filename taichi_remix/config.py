@@ -322,6 +322,14 @@ def resolve_config_path(name_or_path: str | Path, relative_to: Path | None = Non
     raise UserError(f"config '{name_or_path}' is neither a file nor a packaged config ({names})")
 
 
+def dataset_config_for(layout: str, folder: Path) -> str | None:
+    """The packaged config that suits a sequence: ``synthetic`` for the generator's output, else the
+    layout's own (``tum``, ``replica``, ...), else None (the preset alone)."""
+    if (folder / "scene.json").is_file():
+        return "synthetic"
+    return layout if (CONFIG_DIR / f"{layout}.yaml").is_file() else None
+
+
 def available_configs() -> list[str]:
     """Names of the packaged configs (presets and datasets)."""
     return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))

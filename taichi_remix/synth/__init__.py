@@ -8,7 +8,7 @@
 World frame: z up, floor at z = 0, metres; poses camera-to-world with OpenCV camera axes.
 """
 
-from .generate import generate
+from .generate import generate, rebuild_scene
 from .layouts import SCENES
 
-__all__ = ["SCENES", "generate"]
+__all__ = ["SCENES", "generate", "rebuild_scene"]

@@ -18,6 +18,7 @@ from .groundtruth import SurfacePoints, scene_mesh
 from .layouts import SCENES
 from .noise import in_range, kinect
 from .raycast import Renderer
+from .scene import Scene
 from .trajectory import MIN_CLEARANCE, camera_path
 
 GENERATOR_VERSION = 1
@@ -44,6 +45,23 @@ def sequence_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator, 
     Separate streams keep the poses of a seed the same whatever the noise model.
     """
     return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))  # type: ignore
+
+
+def rebuild_scene(folder: Path) -> Scene:
+    """The analytic scene behind a generated sequence (from its ``scene.json``), for exact distances.
+
+    Raises:
+        UserError: ``folder`` holds no readable ``scene.json`` of this generator.
+    """
+    meta_path = Path(folder) / "scene.json"
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        name, seed = meta["scene"], int(meta["seed"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise UserError("not a synthetic sequence's scene.json", path=meta_path) from None
+    if meta.get("version") != GENERATOR_VERSION or name not in SCENES:
+        raise UserError(f"scene.json is from another generator version ({meta.get('version')})", path=meta_path)
+    return SCENES[name](sequence_rngs(seed)[0])
 
 
 def _check_args(out: Path, scene: str, frames: int, width: int, height: int, noise: str, seed: int) -> None:

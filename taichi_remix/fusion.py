@@ -1,0 +1,75 @@
+"""Fusing a sequence at known poses into a fine TSDF volume and the coarse grid (``fuse --poses gt``).
+
+The fine mesh comes from a static :class:`~taichi_remix.volume.sparse.SparseVolume` at the moving
+volume's resolution covering the whole sequence (the explicit result a TSDF-fusion user expects); the
+coarse mesh from the global coarse grid, which fuses every keyframe (``mapping.keyframe_every``) at
+reduced resolution so that bundle adjustment can later re-fuse them.
+"""
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import Config
+from .errors import warn
+from .io.frame import Frame
+from .volume.coarse import CoarseGrid
+from .volume.sparse import SparseVolume
+
+
+@dataclass
+class FrameTiming:
+    """Milliseconds spent on one frame."""
+
+    index: int
+    timestamp: float
+    fine_ms: float
+    coarse_ms: float
+
+
+@dataclass
+class KnownPoseFusion:
+    """The volumes of a run fused at given poses, and what it cost."""
+
+    fine: SparseVolume
+    coarse: CoarseGrid
+    keyframe_every: int
+    timings: list[FrameTiming] = field(default_factory=list)
+    skipped: list[int] = field(default_factory=list)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "KnownPoseFusion":
+        mv = cfg.moving_volume
+        fine = SparseVolume(mv.voxel_size, mv.trunc_voxels * mv.voxel_size, mv.max_weight, with_color=True)
+        return cls(fine, CoarseGrid(cfg.coarse), cfg.mapping.keyframe_every)
+
+    def add(self, frame: Frame, pose: np.ndarray) -> None:
+        """Fuse ``frame`` at camera-to-world ``pose`` (into the coarse grid too when it is a keyframe)."""
+        t0 = time.perf_counter()
+        self.fine.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
+        t1 = time.perf_counter()
+        if frame.index % self.keyframe_every == 0:
+            self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics, pose)
+        t2 = time.perf_counter()
+        self.timings.append(FrameTiming(frame.index, frame.timestamp, 1e3 * (t1 - t0), 1e3 * (t2 - t1)))
+
+    def fuse_ground_truth(self, frames: Iterable[Frame], progress: Callable[[Frame], None] | None = None) -> None:
+        """Fuse every frame at its ground-truth pose; frames without one are skipped and counted."""
+        for frame in frames:
+            if frame.gt_pose is None:
+                self.skipped.append(frame.index)
+            else:
+                self.add(frame, frame.gt_pose)
+            if progress is not None:
+                progress(frame)
+        if self.skipped:
+            warn(f"{len(self.skipped)} frame(s) without a ground-truth pose were not fused "
+                 f"(first: frame {self.skipped[0]})")
+
+    def timings_csv(self) -> str:
+        """Per-frame timings as CSV text."""
+        rows = ["frame,timestamp,fine_ms,coarse_ms"]
+        rows += [f"{t.index},{t.timestamp:.6f},{t.fine_ms:.3f},{t.coarse_ms:.3f}" for t in self.timings]
+        return "\n".join(rows) + "\n"
