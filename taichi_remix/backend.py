@@ -69,23 +69,24 @@ def init_backend(arch: str | None = None, threads: int | None = None, debug: boo
         debug: Taichi debug mode (out-of-bounds checks); tests use it.
 
     Returns:
-        The backend in use. A second call with the same (or default) arguments returns it again.
+        The backend in use. A later call returns it again when the arguments it gives (arch, threads,
+        debug=True) agree with it.
 
     Raises:
         UserError: an unknown arch or a bad thread count.
         RuntimeError: Taichi was already initialised with other settings.
     """
     global _backend
+    if _backend is not None:
+        wanted_arch = arch.lower() if arch else None
+        if ((wanted_arch is not None and wanted_arch not in (_backend.requested, _backend.arch))
+                or (threads is not None and threads != _backend.threads) or (debug and not _backend.debug)):
+            raise RuntimeError(f"Taichi is already initialised as {_backend}; it can be initialised once")
+        return _backend
     requested = (arch or os.environ.get("TAICHI_REMIX_ARCH") or "auto").lower()
     if requested not in ARCHES:
         raise UserError(f"unknown arch '{requested}' (choose {', '.join(ARCHES)})")
     n_threads = _requested_threads(threads)
-    if _backend is not None:
-        same = (requested in (_backend.requested, _backend.arch) and n_threads == _backend.threads
-                and debug == _backend.debug)
-        if not same and (arch is not None or threads is not None or debug):
-            raise RuntimeError(f"Taichi is already initialised as {_backend}; it can be initialised once")
-        return _backend
 
     import taichi as ti
     from taichi.lang import impl
@@ -93,7 +94,7 @@ def init_backend(arch: str | None = None, threads: int | None = None, debug: boo
     cache_dir = kernel_cache_dir()
     cache_dir.mkdir(parents=True, exist_ok=True)
     ti.init(arch=ti.cpu if requested == "cpu" else ti.cuda, cpu_max_num_threads=n_threads, debug=debug,
-            offline_cache=True, offline_cache_file_path=str(cache_dir), log_level=ti.ERROR,
+            offline_cache=os.environ.get("TAICHI_REMIX_OFFLINE_CACHE", "1") != "0", offline_cache_file_path=str(cache_dir), log_level=ti.ERROR,
             default_fp=ti.f32, default_ip=ti.i32)
     actual = "cuda" if impl.current_cfg().arch == ti.cuda else "cpu"
     if requested != actual:

@@ -18,6 +18,9 @@ from .io.frame import Frame
 from .volume.coarse import CoarseGrid
 from .volume.sparse import SparseVolume
 
+# Metres per axis the fine fusion volume addresses (centred on the origin).
+FINE_EXTENT = 160.0
+
 
 @dataclass
 class FrameTiming:
@@ -42,7 +45,8 @@ class KnownPoseFusion:
     @classmethod
     def from_config(cls, cfg: Config) -> "KnownPoseFusion":
         mv = cfg.moving_volume
-        fine = SparseVolume(mv.voxel_size, mv.trunc_voxels * mv.voxel_size, mv.max_weight, with_color=True)
+        fine = SparseVolume(mv.voxel_size, mv.trunc_voxels * mv.voxel_size, mv.max_weight,
+                            extent=(FINE_EXTENT,) * 3, with_color=True)
         return cls(fine, CoarseGrid(cfg.coarse), cfg.mapping.keyframe_every)
 
     def add(self, frame: Frame, pose: np.ndarray) -> None:

@@ -26,4 +26,4 @@ def taichi_backend():
     from taichi_remix.backend import init_backend
 
     arch = os.environ.get("TAICHI_REMIX_TEST_ARCH", "cpu")
-    return init_backend(arch, threads=2, debug=arch == "cpu")
+    return init_backend(arch, threads=int(os.environ.get("TAICHI_REMIX_TEST_THREADS", "2")), debug=arch == "cpu")

@@ -27,7 +27,7 @@ def test_initialises_once_and_refuses_other_settings(tmp_path):
         from taichi_remix.backend import init_backend, current_backend
         assert current_backend() is None
         a = init_backend("cpu", threads=1)
-        assert init_backend() is a and init_backend("cpu", threads=1) is a
+        assert init_backend() is a and init_backend("cpu", threads=1) is a and init_backend("cpu") is a
         try:
             init_backend("cpu", threads=2)
         except RuntimeError as e:

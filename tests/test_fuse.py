@@ -11,10 +11,12 @@ from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
 from taichi_remix.synth import generate, rebuild_scene
 
 VOXEL = 0.02
+# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
+pytestmark = pytest.mark.forked
 
 
 @pytest.fixture(scope="module")
-def fused(tmp_path_factory):
+def fused(tmp_path_factory, taichi_backend):
     seq = generate(tmp_path_factory.mktemp("seq") / "room", frames=20, width=160, height=120)
     run = tmp_path_factory.mktemp("run") / "out"
     result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--poses", "gt", "--out", str(run),

@@ -7,7 +7,8 @@ import torch
 from scenes import SMALL, colour_image, plane_depth, sphere_depth
 from taichi_remix.geometry import make_pose, se3_exp, so3_exp
 
-pytestmark = pytest.mark.usefixtures("taichi_backend")
+# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
+pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
 
 
 def make_volume(voxel=0.02, trunc=0.06, max_weight=np.inf, color=True):

@@ -5,9 +5,13 @@ so a volume whose valid region (its *window*) is at most the ring size never ali
 window that moves only frees the blocks that leave it (see :mod:`.moving`). Voxel ``i`` (a world integer
 index) sits at world position ``i * voxel_size``: integration, queries and meshes share this convention.
 
-Layout (measured fastest in DESIGN.md): ``pointer -> pointer -> pointer -> dense(8^3)``; each pointer
-level has at most 16 cells per axis. The deepest pointer cell (one per block) also holds ``stamp``, the
-last frame that touched the block, used to list each frame's blocks without duplicates.
+Layout: ``dense -> pointer(16) [-> pointer(16)] -> dense(8^3)``, pointer levels of 16 cells per axis (the
+fastest arrangement measured in DESIGN.md) under a small dense top level. As few pointer levels as
+possible: Taichi 1.7.4 on the CPU hangs or crashes once a process holds about 16 pointer SNodes in all,
+so a run's three volumes use one (moving volume) or two (coarse grid, fine volume) each. The pointer
+level right under the dense top is fully allocated, so its cells are kept under 128^3 (16 MB).
+The deepest pointer cell (one per block) also holds ``stamp``, the last frame that touched the block,
+used to list each frame's blocks without duplicates.
 """
 
 from __future__ import annotations
@@ -20,16 +24,14 @@ BLOCK = 8  # voxels per block edge
 BLOCK_VOXELS = BLOCK**3
 
 
-def _split_levels(n: int) -> tuple[int, ...]:
-    """Per-level pointer sizes (each <= 16, powers of two) whose product is ``n`` (a power of two)."""
-    if n < 1 or n & (n - 1):
-        raise ValueError(f"ring size must be a power of two, got {n}")
-    levels = []
-    while n > 16:
-        levels.append(16)
-        n //= 16
-    levels.append(n)
-    return tuple(levels)
+def _split_levels(n: int) -> tuple[int, tuple[int, ...]]:
+    """(dense top size, pointer sizes) per axis whose product is the ring size ``n`` (a power of two)."""
+    if n < 16 or n & (n - 1):
+        raise ValueError(f"ring size must be a power of two >= 16, got {n}")
+    pointers = [16]
+    while n // 16 ** len(pointers) > 8 and n // 16 ** (len(pointers) - 1) > 128:
+        pointers.append(16)
+    return n // 16 ** len(pointers), tuple(pointers)
 
 
 def ring_size_for(extent_blocks: float) -> int:
@@ -56,27 +58,28 @@ class VolumeFields:
     """Per block: the last frame id that touched it (0 = never)."""
     block_snode: ti.SNode
     """The deepest pointer level: one cell per block; struct-for over it visits active blocks."""
-    root_snode: ti.SNode
-    """The top pointer level; deactivating it frees the whole volume."""
+    pointer_snodes: tuple[ti.SNode, ...]
+    """The pointer levels, top first; deactivating them frees the whole volume."""
     ring_blocks: int
     """Blocks per axis addressed by the ring."""
 
 
 def allocate_fields(ring_blocks: int, with_color: bool) -> VolumeFields:
     """Create the sparse fields of a volume with ``ring_blocks`` blocks per axis in its ring."""
-    levels = _split_levels(ring_blocks)
+    top, pointers = _split_levels(ring_blocks)
     tsdf = ti.field(ti.f32)
     weight = ti.field(ti.f32)
     stamp = ti.field(ti.i32)
     color = ti.Vector.field(3, ti.f32) if with_color else None
     color_weight = ti.field(ti.f32) if with_color else None
-    root = ti.root.pointer(ti.ijk, levels[0])
-    node = root
-    for n in levels[1:]:
+    node = ti.root.dense(ti.ijk, top)
+    pointer_nodes = []
+    for n in pointers:
         node = node.pointer(ti.ijk, n)
+        pointer_nodes.append(node)
     node.place(stamp)
     voxels = node.dense(ti.ijk, BLOCK)
     voxels.place(tsdf, weight)
     if with_color:
         voxels.place(color, color_weight)
-    return VolumeFields(tsdf, weight, color, color_weight, stamp, node, root, ring_blocks)
+    return VolumeFields(tsdf, weight, color, color_weight, stamp, node, tuple(pointer_nodes), ring_blocks)

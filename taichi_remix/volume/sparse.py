@@ -296,4 +296,5 @@ class SparseVolume:
 
     def clear(self) -> None:
         """Free every block."""
-        self.fields.root_snode.deactivate_all()
+        for node in reversed(self.fields.pointer_snodes):
+            node.deactivate_all()
