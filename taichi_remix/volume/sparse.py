@@ -173,22 +173,24 @@ class SparseVolume:
             d = depth[v, u]
             if d > 0:
                 ray = ti.Vector([(u - cx) / fx, (v - cy) / fy, 1.0])
+                previous = ti.Vector([2**30, 0, 0])
                 for s in range(n_steps + 1):
                     z = d - self.trunc + s * (2.0 * self.trunc / n_steps)
-                    if z > 0:
-                        p = R @ (ray * z) + t
-                        voxel = ti.floor(p / self.voxel_size, ti.i32)
-                        block = self.block_of(voxel)
-                        if self.in_window(block):
-                            bslot = self.slot(voxel) // BLOCK
-                            # De-integration visits only blocks that exist: reading stamp of an
-                            # inactive block would not allocate, but atomic_max would.
-                            if allocate or ti.is_active(self.fields.block_snode, bslot):
-                                old = ti.atomic_max(self.fields.stamp[bslot], frame_id)
-                                if old != frame_id:
-                                    k = ti.atomic_add(self._n_touched[None], 1)
-                                    if k < MAX_TOUCHED_BLOCKS:
-                                        self._touched[k] = block
+                    p = R @ (ray * z) + t
+                    voxel = ti.floor(p / self.voxel_size, ti.i32)
+                    block = self.block_of(voxel)
+                    # Consecutive samples mostly fall in one block: mark it once.
+                    if z > 0 and (block != previous).any() and self.in_window(block):
+                        previous = block
+                        bslot = self.slot(voxel) // BLOCK
+                        # De-integration visits only blocks that exist: reading stamp of an
+                        # inactive block would not allocate, but atomic_max would.
+                        if allocate or ti.is_active(self.fields.block_snode, bslot):
+                            old = ti.atomic_max(self.fields.stamp[bslot], frame_id)
+                            if old != frame_id:
+                                k = ti.atomic_add(self._n_touched[None], 1)
+                                if k < MAX_TOUCHED_BLOCKS:
+                                    self._touched[k] = block
 
     @ti.kernel
     def _update_voxels(self, depth: ti.types.ndarray(), rgb: ti.types.ndarray(), pose: ti.types.ndarray(),
@@ -197,24 +199,30 @@ class SparseVolume:
         R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         height, width = depth.shape[0], depth.shape[1]
-        for k, i in ti.ndrange(n_blocks, BLOCK_VOXELS):
-            local = ti.Vector([i // (BLOCK * BLOCK), (i // BLOCK) % BLOCK, i % BLOCK])
-            voxel = self._touched[k] * BLOCK + local
-            p = R.transpose() @ (voxel * self.voxel_size - t)
-            if p.z > 1e-6:
-                u = ti.cast(ti.round(fx * p.x / p.z + cx), ti.i32)
-                v = ti.cast(ti.round(fy * p.y / p.z + cy), ti.i32)
-                if 0 <= u < width and 0 <= v < height:
-                    d = depth[v, u]
-                    sdf = d - p.z
-                    if d > 0 and sdf >= -self.trunc:
-                        obs = ti.min(1.0, sdf / self.trunc)
-                        s = self.slot(voxel)
-                        self._fuse(s, obs, sign)
-                        if ti.static(self.with_color):
-                            if ti.abs(sdf) < self.trunc:
-                                c = ti.Vector([rgb[v, u, 0], rgb[v, u, 1], rgb[v, u, 2]]) / 255.0
-                                self._fuse_color(s, c, sign)
+        for k in range(n_blocks):
+            block = self._touched[k]
+            origin = block * BLOCK
+            base_slot = self.slot(origin)
+            # Camera-frame position of the block's first voxel and the steps along the voxel axes.
+            p0 = R.transpose() @ (origin * self.voxel_size - t)
+            step = R.transpose() * self.voxel_size
+            for i in range(BLOCK_VOXELS):
+                local = ti.Vector([i // (BLOCK * BLOCK), (i // BLOCK) % BLOCK, i % BLOCK])
+                p = p0 + step @ local
+                if p.z > 1e-6:
+                    u = ti.cast(ti.round(fx * p.x / p.z + cx), ti.i32)
+                    v = ti.cast(ti.round(fy * p.y / p.z + cy), ti.i32)
+                    if 0 <= u < width and 0 <= v < height:
+                        d = depth[v, u]
+                        sdf = d - p.z
+                        if d > 0 and sdf >= -self.trunc:
+                            obs = ti.min(1.0, sdf / self.trunc)
+                            s = base_slot + local
+                            self._fuse(s, obs, sign)
+                            if ti.static(self.with_color):
+                                if ti.abs(sdf) < self.trunc:
+                                    c = ti.Vector([rgb[v, u, 0], rgb[v, u, 1], rgb[v, u, 2]]) / 255.0
+                                    self._fuse_color(s, c, sign)
 
     @ti.func
     def _fuse(self, s, obs, sign):
