@@ -225,30 +225,26 @@ class SparseVolume:
                                     self._fuse_color(s, c, sign)
 
     @ti.func
-    def _fuse(self, s, obs, sign):
-        w = self.fields.weight[s]
+    def _average(self, value: ti.template(), weight: ti.template(), s, obs, sign, empty):
+        """Add (sign > 0) or remove one observation to the running average ``value`` of weight ``weight``."""
+        w = weight[s]
         if sign > 0:
-            self.fields.tsdf[s] = (self.fields.tsdf[s] * w + obs) / (w + 1.0)
-            self.fields.weight[s] = ti.min(w + 1.0, self.max_weight)
+            value[s] = (value[s] * w + obs) / (w + 1.0)
+            weight[s] = ti.min(w + 1.0, self.max_weight)
         elif w > 1.0:
-            self.fields.tsdf[s] = (self.fields.tsdf[s] * w - obs) / (w - 1.0)
-            self.fields.weight[s] = w - 1.0
+            value[s] = (value[s] * w - obs) / (w - 1.0)
+            weight[s] = w - 1.0
         else:
-            self.fields.tsdf[s] = 1.0
-            self.fields.weight[s] = 0.0
+            value[s] = empty
+            weight[s] = 0.0
+
+    @ti.func
+    def _fuse(self, s, obs, sign):
+        self._average(self.fields.tsdf, self.fields.weight, s, obs, sign, 1.0)
 
     @ti.func
     def _fuse_color(self, s, c, sign):
-        w = self.fields.color_weight[s]
-        if sign > 0:
-            self.fields.color[s] = (self.fields.color[s] * w + c) / (w + 1.0)
-            self.fields.color_weight[s] = ti.min(w + 1.0, self.max_weight)
-        elif w > 1.0:
-            self.fields.color[s] = (self.fields.color[s] * w - c) / (w - 1.0)
-            self.fields.color_weight[s] = w - 1.0
-        else:
-            self.fields.color[s] = ti.Vector([0.0, 0.0, 0.0])
-            self.fields.color_weight[s] = 0.0
+        self._average(self.fields.color, self.fields.color_weight, s, c, sign, ti.Vector([0.0, 0.0, 0.0]))
 
     # ----- bookkeeping ------------------------------------------------------------------------------
     @ti.kernel
