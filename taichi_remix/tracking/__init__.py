@@ -1,0 +1,1 @@
+"""Camera tracking by randomized optimization (particle swarm templates) against the moving volume."""
