@@ -12,7 +12,6 @@ import functools
 import taichi as ti
 import torch
 
-from .layout import BLOCK
 from .sparse import SparseVolume
 
 
@@ -134,15 +133,24 @@ def query(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torch.
     return TrilinearQuery.apply(points, vol)
 
 
+@ti.func
+def nearest_tsdf(vol: ti.template(), x):
+    """(observed, TSDF) of the voxel nearest world point ``x``; TSDF 1 where unobserved."""
+    voxel = ti.round(x / vol.voxel_size, ti.i32)
+    ok = vol.is_observed(voxel)
+    value = 1.0
+    if ok:
+        value = vol.fields.tsdf[vol.slot(voxel)]
+    return ok, value
+
+
 @ti.kernel
 def _nearest_kernel(vol: ti.template(), points: ti.types.ndarray(), tsdf: ti.types.ndarray(),
                     valid: ti.types.ndarray()):
     for i in range(points.shape[0]):
-        x = ti.Vector([points[i, 0], points[i, 1], points[i, 2]], dt=ti.f32)
-        voxel = ti.round(x / vol.voxel_size, ti.i32)
-        ok = vol.is_observed(voxel)
+        ok, value = nearest_tsdf(vol, ti.Vector([points[i, 0], points[i, 1], points[i, 2]], dt=ti.f32))
         valid[i] = ok
-        tsdf[i] = vol.fields.tsdf[vol.slot(voxel)] if ok else 1.0
+        tsdf[i] = value
 
 
 def nearest(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -155,4 +163,4 @@ def nearest(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torc
     return tsdf, valid.bool()
 
 
-__all__ = ["BLOCK", "TrilinearQuery", "nearest", "query", "query_with_gradients", "trilinear"]
+__all__ = ["TrilinearQuery", "nearest", "nearest_tsdf", "query", "query_with_gradients", "trilinear"]

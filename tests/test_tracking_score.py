@@ -1,0 +1,71 @@
+"""The particle scoring kernel against a NumPy reference built on the nearest-voxel query."""
+
+import numpy as np
+import pytest
+import torch
+
+from scenes import SMALL, colour_image, plane_depth, sphere_depth
+from taichi_remix.geometry import backproject, se3_exp
+from taichi_remix.tracking.pst import build_template
+
+# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
+pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+
+TRUE_POSE = se3_exp(np.array([0.02, -0.01, 0.0, 0.01, 0.02, 0.0]))
+
+
+def scene_depth(pose):
+    depth = sphere_depth(SMALL, pose, [0.0, 0.0, 1.0], 0.25)
+    depth[depth == 0] = plane_depth(SMALL, pose, [0, 0, 1], 1.5)[depth == 0]
+    return depth
+
+
+@pytest.fixture()
+def volume():
+    from taichi_remix.volume.sparse import SparseVolume
+
+    vol = SparseVolume(0.01, 0.03, 40.0, extent=(20.0, 20.0, 20.0), with_color=False)
+    for k in range(3):
+        pose = se3_exp(np.array([0.01 * k, 0.0, 0.0, 0.0, 0.01 * k, 0.0]))
+        vol.integrate(scene_depth(pose), colour_image(SMALL), SMALL, pose)
+    return vol
+
+
+def test_scores_match_numpy_reference(volume):
+    from taichi_remix.tracking.score import particle_poses, score_particles
+    from taichi_remix.volume.query import nearest
+
+    points = backproject(scene_depth(TRUE_POSE), SMALL)[::7]
+    rows = build_template(64, 0)
+    size = np.array([0.02, 0.02, 0.02, 0.01, 0.01, 0.01])
+    fitness, counts = score_particles(volume, points, TRUE_POSE, rows, size)
+    for k, T in enumerate(particle_poses(TRUE_POSE, rows, size)):
+        world = torch.tensor(points @ T[:3, :3].T + T[:3, 3], dtype=torch.float32)
+        tsdf, valid = nearest(volume, world)
+        assert counts[k] == int(valid.sum())
+        assert fitness[k] == pytest.approx(float(tsdf[valid].abs().mean()), abs=1e-5)
+    # The true pose (row 0) is among the best fits, and fitness grows with the size of the perturbation.
+    assert fitness[0] < 0.1 and fitness[0] <= np.percentile(fitness, 5)
+    means = [float(np.mean(score_particles(volume, points, TRUE_POSE, rows, size * f)[0])) for f in (0.5, 1, 2)]
+    assert fitness[0] < means[0] < means[1] < means[2]
+
+
+def test_a_particle_that_sees_nothing_never_wins(volume):
+    from taichi_remix.tracking.score import score_particles
+
+    points = backproject(scene_depth(TRUE_POSE), SMALL)[::7]
+    far_away = np.array([[0, 0, 0, 0, 0, 0], [1.0, 0, 0, 0, 0, 0]], np.float32)
+    fitness, counts = score_particles(volume, points, TRUE_POSE, far_away, np.array([100.0, 0, 0, 0, 0, 0]))
+    assert counts[1] == 0 and np.isinf(fitness[1]) and counts[0] > 0
+
+
+def test_particle_poses_compose_translation_and_left_rotation():
+    from taichi_remix.geometry import quat_to_matrix
+    from taichi_remix.tracking.score import particle_poses
+
+    row = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
+    size = np.array([0.1, 0, 0, 0, 0, np.sin(0.05)])
+    T = particle_poses(TRUE_POSE, row, size)[0]
+    np.testing.assert_allclose(T[:3, 3], TRUE_POSE[:3, 3] + [0.1, 0, 0])
+    dR = quat_to_matrix(np.array([0, 0, np.sin(0.05), np.cos(0.05)]))
+    np.testing.assert_allclose(T[:3, :3], dR @ TRUE_POSE[:3, :3], atol=1e-12)
