@@ -1,0 +1,64 @@
+"""Tracking synthetic frames against a volume fused at the ground-truth poses of earlier frames."""
+
+import numpy as np
+import pytest
+
+from taichi_remix.config import load_config
+from taichi_remix.geometry import invert, so3_log
+from taichi_remix.io.sequence import open_sequence
+from taichi_remix.synth import generate
+
+# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
+pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+
+
+def pose_error(a, b):
+    delta = invert(a) @ b
+    return float(np.linalg.norm(delta[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(delta[:3, :3]))))
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    return open_sequence(generate(tmp_path_factory.mktemp("seq") / "room", frames=12, width=160, height=120))
+
+
+def test_tracking_recovers_the_next_pose_from_the_previous_one(sequence, tmp_path):
+    from taichi_remix.tracking.tracker import Tracker
+    from taichi_remix.volume.moving import MovingVolume
+
+    cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[1024, 512, 256]",
+                                                      "tracking.templates_per_size=1",
+                                                      "moving_volume.voxel_size=0.02"])
+    volume = MovingVolume(cfg.moving_volume, sequence[0].gt_pose[:3, 3])
+    tracker = Tracker(cfg.tracking, template_cache=tmp_path)
+    frames = list(sequence)
+    for f in frames[:6]:
+        volume.integrate(f.depth, f.rgb, f.intrinsics, f.gt_pose)
+    errors = []
+    for prev, cur in zip(frames[5:], frames[6:]):
+        start_t, start_r = pose_error(prev.gt_pose, cur.gt_pose)
+        result = tracker.track(cur, volume, prev.gt_pose)
+        t_err, r_err = pose_error(result.pose, cur.gt_pose)
+        errors.append((start_t, start_r, t_err, r_err))
+        assert result.ok and result.valid_points > 50
+        volume.integrate(cur.depth, cur.rgb, cur.intrinsics, result.pose)
+    errors = np.array(errors)
+    print("start (cm, deg) -> tracked (cm, deg):", np.round(errors * [100, 1, 100, 1], 2).tolist())
+    assert errors[:, 2].max() < 0.01 and errors[:, 3].max() < 0.5  # under 1 cm and half a degree
+    assert errors[:, 2].mean() < 0.5 * errors[:, 0].mean()  # better than not moving at all
+
+
+def test_a_frame_without_depth_is_flagged(sequence, tmp_path):
+    from taichi_remix.io.frame import Frame
+    from taichi_remix.tracking.tracker import Tracker
+    from taichi_remix.volume.moving import MovingVolume
+
+    cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[256]", "tracking.pixel_strides=[8]",
+                                                      "tracking.templates_per_size=1"])
+    f0 = sequence[0]
+    volume = MovingVolume(cfg.moving_volume, f0.gt_pose[:3, 3])
+    volume.integrate(f0.depth, f0.rgb, f0.intrinsics, f0.gt_pose)
+    blank = Frame(1, f0.timestamp, f0.rgb, np.zeros_like(f0.depth), f0.intrinsics, None)
+    result = Tracker(cfg.tracking, template_cache=tmp_path).track(blank, volume, f0.gt_pose)
+    assert not result.ok and result.valid_points == 0
+    np.testing.assert_allclose(result.pose, f0.gt_pose)
