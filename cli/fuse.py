@@ -7,11 +7,13 @@ import click
 
 from .options import config_options, open_from_options, sequence_options
 
+ATE_EVERY = 10  # frames between running-ATE updates on the progress line
+
 
 @click.command()
 @click.argument("seq", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--poses", type=click.Choice(["gt"]), default="gt", show_default=True,
-              help="Where camera poses come from: the sequence's ground truth.")
+@click.option("--poses", type=click.Choice(["tracked", "gt"]), default="tracked", show_default=True,
+              help="Track every frame against the moving volume, or fuse at the ground-truth poses.")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Run folder (default: a new timestamped folder under ./runs).")
 @sequence_options
@@ -19,21 +21,25 @@ from .options import config_options, open_from_options, sequence_options
 @click.pass_context
 def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, preset: str | None,
          config_file: str | None, overrides: tuple[str, ...], **seq_options) -> None:
-    """Fuse the RGB-D sequence SEQ into meshes: OUT/mesh.ply (fine TSDF at the moving volume's voxel
-    size), OUT/mesh_coarse.ply (the coarse grid), OUT/config.yaml and OUT/timings.csv.
+    """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame), mesh.ply
+    (fine TSDF at the moving volume's voxel size), mesh_coarse.ply (the coarse grid), config.yaml,
+    tracking.csv (per-frame fitness, valid points, flags) and timings.csv.
 
     \b
     Example:
-      taichi-remix synth demo --frames 60 && taichi-remix fuse demo --poses gt --out runs/demo
+      taichi-remix synth demo --frames 60 && taichi-remix fuse demo --out runs/demo
     """
+    import numpy as np
     from tqdm import tqdm
 
     from taichi_remix.backend import init_backend
     from taichi_remix.config import dataset_config_for, load_config, write_config
-    from taichi_remix.errors import UserError
-    from taichi_remix.fusion import KnownPoseFusion
+    from taichi_remix.errors import UserError, warn
+    from taichi_remix.eval.ate import ate
     from taichi_remix.io.atomic import write_text_atomic
     from taichi_remix.io.mesh import write_ply
+    from taichi_remix.io.trajectory import write_tum
+    from taichi_remix.pipeline import ExplicitPipeline
     from taichi_remix.run_folder import make_run_dir
     from taichi_remix.volume.mesh import extract_mesh
 
@@ -46,19 +52,58 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, preset: st
     run = make_run_dir(out)
     write_config(cfg, run / "config.yaml", header=f"taichi-remix fuse {seq} --poses {poses}\n"
                  f"preset {preset or 'default'}, config {config_name or 'none'}, overrides {list(overrides)}")
-    fusion = KnownPoseFusion.from_config(cfg)
+    gt = [(r.timestamp, r.gt_pose) for r in sequence.records if r.gt_pose is not None]
+    gt_t, gt_T = (np.array([t for t, _ in gt]), np.array([T for _, T in gt])) if gt else (None, None)
+
     with tqdm(total=len(sequence), unit="frame", desc="fuse", file=sys.stderr, leave=False) as bar:
-        fusion.fuse_ground_truth(sequence, progress=lambda frame: bar.update(1))
+        if poses == "gt":
+            pipeline = None
+            fusion = _fuse_ground_truth(cfg, sequence, bar)
+            stamps = np.array([t.timestamp for t in fusion.timings])
+            trajectory = np.array([r.gt_pose for r in sequence.records if r.gt_pose is not None])
+        else:
+            pipeline = ExplicitPipeline.from_config(cfg)
+
+            def progress(tracked, frame):
+                bar.update(1)
+                if gt and len(pipeline.frames) % ATE_EVERY == 0 and len(pipeline.frames) >= 3:
+                    try:
+                        err = ate(pipeline.timestamps, pipeline.poses, gt_t, gt_T).rmse
+                        bar.set_postfix_str(f"ATE {100 * err:.2f} cm, flagged {len(pipeline.flagged())}")
+                    except ValueError:
+                        pass
+
+            pipeline.run(sequence, progress)
+            fusion, stamps, trajectory = pipeline.fusion, pipeline.timestamps, pipeline.poses
         elapsed = bar.format_dict["elapsed"]
+
+    write_tum(run / "traj.txt", stamps, trajectory)
     fine = extract_mesh(fusion.fine)
     write_ply(run / "mesh.ply", fine.vertices, fine.faces, fine.colors)
     coarse = extract_mesh(fusion.coarse.volume)
     write_ply(run / "mesh_coarse.ply", coarse.vertices, coarse.faces, coarse.colors)
     write_text_atomic(run / "timings.csv", fusion.timings_csv())
-    fps = len(fusion.timings) / elapsed if elapsed > 0 else float("inf")
-    fine_mem, coarse_mem = fusion.fine.memory(), fusion.coarse.volume.memory()
-    click.echo(f"fused {len(fusion.timings)} frames at {fps:.1f} frames/s on {backend.arch} "
-               f"(fine {fine_mem.blocks} blocks, {fine_mem.bytes / 2**20:.0f} MiB; coarse {coarse_mem.blocks} "
-               f"blocks, {coarse_mem.bytes / 2**20:.1f} MiB)")
-    click.echo(f"wrote {run}/mesh.ply ({len(fine.faces)} faces), mesh_coarse.ply ({len(coarse.faces)} faces), "
-               "config.yaml, timings.csv")
+    n = len(stamps)
+    fps = n / elapsed if elapsed > 0 else float("inf")
+    click.echo(f"{'tracked and fused' if pipeline else 'fused'} {n} frames at {fps:.1f} frames/s on "
+               f"{backend.arch}")
+    if pipeline is not None:
+        write_text_atomic(run / "tracking.csv", pipeline.tracking_csv())
+        flagged = pipeline.flagged()
+        if flagged:
+            warn(f"{len(flagged)} frame(s) could not be tracked and were not fused (first: frame {flagged[0]}); "
+                 f"see {run / 'tracking.csv'}")
+        if gt:
+            result = ate(stamps, trajectory, gt_t, gt_T)
+            click.echo(f"ATE RMSE {100 * result.rmse:.2f} cm over {result.matched} frames")
+    click.echo(f"wrote {run}: traj.txt, mesh.ply ({len(fine.faces)} faces), mesh_coarse.ply "
+               f"({len(coarse.faces)} faces), config.yaml, timings.csv"
+               + (", tracking.csv" if pipeline is not None else ""))
+
+
+def _fuse_ground_truth(cfg, sequence, bar):
+    from taichi_remix.fusion import KnownPoseFusion
+
+    fusion = KnownPoseFusion.from_config(cfg)
+    fusion.fuse_ground_truth(sequence, progress=lambda frame: bar.update(1))
+    return fusion

@@ -50,7 +50,7 @@ def cli(ctx: click.Context, arch: str, threads: int | None) -> None:
     Examples:
       taichi-remix synth demo --frames 60          # write a synthetic TUM-layout sequence
       taichi-remix info demo                        # what a sequence folder holds
-      taichi-remix fuse demo --poses gt --out run   # TSDF fusion at the ground-truth poses
+      taichi-remix fuse demo --out run              # track, fuse, write traj.txt and meshes
       taichi-remix config --preset lite --set tracking.iterations=8
     """
     ctx.obj = {"arch": arch, "threads": threads}

@@ -75,7 +75,7 @@ def test_fuse_without_ground_truth_is_a_one_line_error(tmp_path, shared_data):
     shutil.copytree(shared_data / "3dmatch_seq01_nvblox", seq)
     for pose in seq.glob("seq-01/*.pose.txt"):
         pose.unlink()
-    result = CliRunner().invoke(cli, ["fuse", str(seq), "--out", str(tmp_path / "run")])
+    result = CliRunner().invoke(cli, ["fuse", str(seq), "--poses", "gt", "--out", str(tmp_path / "run")])
     assert result.exit_code == 2
     assert result.stderr.strip().splitlines() == [
         f"taichi-remix: error: {seq}: --poses gt needs ground-truth poses, and this sequence has none"]

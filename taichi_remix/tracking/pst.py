@@ -17,8 +17,8 @@ import numpy as np
 from ..io.atomic import atomic_path
 
 DIMS = 6  # rows read as [tx, ty, tz, qx, qy, qz]
-CANDIDATES_PER_POINT = 8
-VERSION = 1
+CANDIDATES_PER_POINT = 4
+VERSION = 2
 
 
 def uniform_ball(n: int, rng: np.random.Generator, dims: int = DIMS) -> np.ndarray:
@@ -30,7 +30,7 @@ def uniform_ball(n: int, rng: np.random.Generator, dims: int = DIMS) -> np.ndarr
 
 def farthest_points(candidates: np.ndarray, n: int, first: np.ndarray) -> np.ndarray:
     """``n`` points: ``first``, then repeatedly the candidate farthest from all points chosen so far."""
-    chosen = np.empty((n, candidates.shape[1]))
+    chosen = np.empty((n, candidates.shape[1]), candidates.dtype)
     chosen[0] = first
     dist = np.sum((candidates - first) ** 2, axis=1)
     for i in range(1, n):
@@ -45,8 +45,8 @@ def build_template(size: int, index: int) -> np.ndarray:
     if size < 1:
         raise ValueError(f"a template needs at least one row, got {size}")
     rng = np.random.default_rng([VERSION, size, index])
-    candidates = uniform_ball(size * CANDIDATES_PER_POINT, rng)
-    return farthest_points(candidates, size, np.zeros(DIMS)).astype(np.float32)
+    candidates = uniform_ball(size * CANDIDATES_PER_POINT, rng).astype(np.float32)
+    return farthest_points(candidates, size, np.zeros(DIMS, np.float32)).astype(np.float32)
 
 
 def template_cache_dir() -> Path:

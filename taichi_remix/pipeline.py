@@ -1,0 +1,101 @@
+"""The explicit pipeline: track each frame against the moving volume, then fuse it (``fuse`` default).
+
+The first frame's pose is its ground truth when there is one (so trajectories share a frame), else the
+identity. A frame the tracker flags (too few valid points, fitness above the threshold) is reported and
+not fused; it gets the last good pose and tracking continues from there.
+"""
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import Config
+from .fusion import KnownPoseFusion
+from .io.frame import Frame
+from .tracking.tracker import Tracker
+from .volume.moving import MovingVolume
+
+
+@dataclass
+class TrackedFrame:
+    """What tracking made of one frame."""
+
+    index: int
+    timestamp: float
+    pose: np.ndarray
+    fitness: float
+    valid_points: int
+    ok: bool
+    track_ms: float
+
+
+@dataclass
+class ExplicitPipeline:
+    """Moving volume + tracker + the fine and coarse fusion of :class:`~taichi_remix.fusion.KnownPoseFusion`."""
+
+    cfg: Config
+    fusion: KnownPoseFusion
+    tracker: Tracker
+    moving: MovingVolume | None = None
+    frames: list[TrackedFrame] = field(default_factory=list)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "ExplicitPipeline":
+        return cls(cfg, KnownPoseFusion.from_config(cfg), Tracker(cfg.tracking))
+
+    def _initial_pose(self) -> np.ndarray:
+        good = [f for f in self.frames if f.ok]
+        last = good[-1].pose
+        if self.cfg.tracking.constant_velocity and len(good) >= 2:
+            return last @ np.linalg.inv(good[-2].pose) @ last
+        return last
+
+    def process(self, frame: Frame) -> TrackedFrame:
+        """Track ``frame`` (the first one is placed at its ground truth or the identity) and fuse it."""
+        t0 = time.perf_counter()
+        if not self.frames:
+            pose = frame.gt_pose if frame.gt_pose is not None else np.eye(4)
+            self.moving = MovingVolume(self.cfg.moving_volume, pose[:3, 3])
+            tracked = TrackedFrame(frame.index, frame.timestamp, pose, 0.0, int((frame.depth > 0).sum()), True, 0.0)
+        else:
+            init = self._initial_pose()
+            result = self.tracker.track(frame, self.moving, init)
+            pose = result.pose if result.ok else self.frames[-1].pose if self.frames[-1].ok else init
+            tracked = TrackedFrame(frame.index, frame.timestamp, pose, result.fitness, result.valid_points,
+                                   result.ok, 1e3 * (time.perf_counter() - t0))
+        if tracked.ok:
+            self.moving.follow(pose[:3, 3])
+            self.moving.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
+            self.fusion.add(frame, pose)
+        self.frames.append(tracked)
+        return tracked
+
+    def run(self, frames: Iterable[Frame], progress: Callable[[TrackedFrame, Frame], None] | None = None) -> None:
+        """Process every frame, calling ``progress`` after each."""
+        for frame in frames:
+            tracked = self.process(frame)
+            if progress is not None:
+                progress(tracked, frame)
+
+    @property
+    def poses(self) -> np.ndarray:
+        """[N, 4, 4] camera-to-world poses of every processed frame."""
+        return np.array([f.pose for f in self.frames])
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        """[N] input timestamps of every processed frame."""
+        return np.array([f.timestamp for f in self.frames])
+
+    def flagged(self) -> list[int]:
+        """Indices of the frames the tracker flagged."""
+        return [f.index for f in self.frames if not f.ok]
+
+    def tracking_csv(self) -> str:
+        """Per-frame tracking health as CSV text."""
+        rows = ["frame,timestamp,fitness,valid_points,ok,track_ms"]
+        rows += [f"{f.index},{f.timestamp:.6f},{f.fitness:.5f},{f.valid_points},{int(f.ok)},{f.track_ms:.2f}"
+                 for f in self.frames]
+        return "\n".join(rows) + "\n"

@@ -1,0 +1,36 @@
+"""``taichi-remix fuse`` with tracking (the explicit pipeline) end to end on a synthetic sequence."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from taichi_remix.cli.main import cli
+from taichi_remix.eval.ate import ate_from_files
+from taichi_remix.io.trajectory import read_tum
+from taichi_remix.synth import generate
+
+# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
+pytestmark = pytest.mark.forked
+
+SMALL_SEARCH = ["--set", "tracking.pst_sizes=[1024, 512, 256]", "--set", "tracking.templates_per_size=1",
+                "--set", "moving_volume.voxel_size=0.02"]
+
+
+def test_tracked_run_writes_the_trajectory_and_stays_on_ground_truth(tmp_path, taichi_backend):
+    seq = generate(tmp_path / "seq", frames=25, width=160, height=120)
+    run = tmp_path / "run"
+    result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--out", str(run), *SMALL_SEARCH],
+                                catch_exceptions=False)
+    assert result.exit_code == 0, result.output + result.stderr
+    stamps, poses = read_tum(run / "traj.txt")
+    gt_stamps, gt_poses = read_tum(seq / "groundtruth.txt")
+    np.testing.assert_allclose(stamps, gt_stamps, atol=1e-6)  # one pose per input frame, input timestamps
+    np.testing.assert_allclose(poses[0], gt_poses[0], atol=1e-8)  # the first frame sits at its ground truth
+    error = ate_from_files(run / "traj.txt", seq / "groundtruth.txt")
+    print(f"tracked ATE {100 * error.rmse:.2f} cm, max {100 * error.max:.2f} cm over {error.matched} frames")
+    assert error.rmse < 0.01 and error.max < 0.02
+    assert f"ATE RMSE {100 * error.rmse:.2f} cm" in result.stdout
+    rows = (run / "tracking.csv").read_text().splitlines()
+    assert len(rows) == 26 and all(r.split(",")[4] == "1" for r in rows[1:])
+    for name in ("mesh.ply", "mesh_coarse.ply", "config.yaml", "timings.csv"):
+        assert (run / name).is_file()
