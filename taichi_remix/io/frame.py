@@ -106,12 +106,6 @@ class Sequence(_SequenceABC):
         out._warned = self._warned
         return out
 
-    def with_intrinsics(self, intrinsics: Intrinsics) -> Sequence:
-        """The same frames with other intrinsics (a user's override)."""
-        out = self.select()
-        out.intrinsics = intrinsics
-        return out
-
     def _warn_once(self, key: str, message: str) -> None:
         if key not in self._warned:
             self._warned.add(key)

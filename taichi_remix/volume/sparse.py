@@ -90,11 +90,6 @@ class SparseVolume:
         """Move the window's lower corner (callers must first free blocks that leave it)."""
         self._window_lo[None] = [int(v) for v in lo]
 
-    def window_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """World-space (min, max) corners of the window in metres."""
-        lo = np.array(self.window_lo) * self.block_size
-        return lo, lo + np.array(self.window_blocks) * self.block_size
-
     @ti.func
     def in_window(self, block):
         rel = block - self._window_lo[None]
