@@ -6,6 +6,7 @@ not fused; it gets the last good pose and tracking continues from there.
 """
 
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -13,6 +14,7 @@ import numpy as np
 
 from .config import Config
 from .fusion import KnownPoseFusion
+from .geometry import invert
 from .io.frame import Frame
 from .tracking.tracker import Tracker
 from .volume.moving import MovingVolume
@@ -40,16 +42,17 @@ class ExplicitPipeline:
     tracker: Tracker
     moving: MovingVolume | None = None
     frames: list[TrackedFrame] = field(default_factory=list)
+    good_poses: deque = field(default_factory=lambda: deque(maxlen=2))
+    """The last two well-tracked poses (the start of the next search)."""
 
     @classmethod
     def from_config(cls, cfg: Config) -> "ExplicitPipeline":
         return cls(cfg, KnownPoseFusion.from_config(cfg), Tracker(cfg.tracking))
 
     def _initial_pose(self) -> np.ndarray:
-        good = [f for f in self.frames if f.ok]
-        last = good[-1].pose
-        if self.cfg.tracking.constant_velocity and len(good) >= 2:
-            return last @ np.linalg.inv(good[-2].pose) @ last
+        last = self.good_poses[-1]
+        if self.cfg.tracking.constant_velocity and len(self.good_poses) == 2:
+            return last @ invert(self.good_poses[0]) @ last
         return last
 
     def process(self, frame: Frame) -> TrackedFrame:
@@ -62,10 +65,11 @@ class ExplicitPipeline:
         else:
             init = self._initial_pose()
             result = self.tracker.track(frame, self.moving, init)
-            pose = result.pose if result.ok else self.frames[-1].pose if self.frames[-1].ok else init
+            pose = result.pose if result.ok else self.good_poses[-1]
             tracked = TrackedFrame(frame.index, frame.timestamp, pose, result.fitness, result.valid_points,
                                    result.ok, 1e3 * (time.perf_counter() - t0))
         if tracked.ok:
+            self.good_poses.append(pose)
             self.moving.follow(pose[:3, 3])
             self.moving.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
             self.fusion.add(frame, pose)
