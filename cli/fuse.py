@@ -23,7 +23,7 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, preset: st
          config_file: str | None, overrides: tuple[str, ...], **seq_options) -> None:
     """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame), mesh.ply
     (fine TSDF at the moving volume's voxel size), mesh_coarse.ply (the coarse grid), config.yaml,
-    tracking.csv (per-frame fitness, valid points, flags) and timings.csv.
+    tracking.csv (per-frame fitness, valid points, flags, final search size) and timings.csv.
 
     \b
     Example:

@@ -53,6 +53,16 @@ class TrackingConfig:
     """A frame with fewer valid sampled depth points than this is flagged as untracked."""
     max_fitness: float = 0.5
     """A frame whose final fitness (mean |TSDF| in truncation units) exceeds this is flagged as lost."""
+    trilinear_iterations: int = 3
+    """The last iterations score with trilinear instead of nearest-voxel lookups (sub-voxel accuracy)."""
+    coarse_stage_fitness: float = 0.5
+    """Search the coarse grid first when the start pose fits the moving volume worse than this."""
+    coarse_iterations: int = 10
+    """Iterations of that coarse-grid stage (0 = never)."""
+    coarse_init_search_size: float = 0.05
+    """Start search size of the coarse-grid stage per dimension."""
+    coarse_scale_coefficient: float = 0.5
+    """s_c of the coarse-grid stage (its fitness is in units of the coarse truncation)."""
 
 
 @dataclass

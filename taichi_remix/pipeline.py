@@ -31,6 +31,8 @@ class TrackedFrame:
     valid_points: int
     ok: bool
     track_ms: float
+    search_size: float = 0.0
+    """Largest final search size over the six dimensions (how far the search still looked)."""
 
 
 @dataclass
@@ -64,10 +66,10 @@ class ExplicitPipeline:
             tracked = TrackedFrame(frame.index, frame.timestamp, pose, 0.0, int((frame.depth > 0).sum()), True, 0.0)
         else:
             init = self._initial_pose()
-            result = self.tracker.track(frame, self.moving, init)
+            result = self.tracker.track(frame, self.moving, init, coarse=self.fusion.coarse.volume)
             pose = result.pose if result.ok else self.good_poses[-1]
             tracked = TrackedFrame(frame.index, frame.timestamp, pose, result.fitness, result.valid_points,
-                                   result.ok, 1e3 * (time.perf_counter() - t0))
+                                   result.ok, 1e3 * (time.perf_counter() - t0), float(result.search_size.max()))
         if tracked.ok:
             self.good_poses.append(pose)
             self.moving.follow(pose[:3, 3])
@@ -99,7 +101,7 @@ class ExplicitPipeline:
 
     def tracking_csv(self) -> str:
         """Per-frame tracking health as CSV text."""
-        rows = ["frame,timestamp,fitness,valid_points,ok,track_ms"]
-        rows += [f"{f.index},{f.timestamp:.6f},{f.fitness:.5f},{f.valid_points},{int(f.ok)},{f.track_ms:.2f}"
-                 for f in self.frames]
+        rows = ["frame,timestamp,fitness,valid_points,ok,track_ms,search_size"]
+        rows += [f"{f.index},{f.timestamp:.6f},{f.fitness:.5f},{f.valid_points},{int(f.ok)},{f.track_ms:.2f},"
+                 f"{f.search_size:.5f}" for f in self.frames]
         return "\n".join(rows) + "\n"

@@ -48,6 +48,35 @@ def test_tracking_recovers_the_next_pose_from_the_previous_one(sequence, tmp_pat
     assert errors[:, 2].mean() < 0.5 * errors[:, 0].mean()  # better than not moving at all
 
 
+def test_a_5cm_5deg_offset_is_recovered_within_5mm_and_half_a_degree(tmp_path):
+    from taichi_remix.geometry import so3_exp
+    from taichi_remix.tracking.tracker import Tracker
+    from taichi_remix.volume.coarse import CoarseGrid
+    from taichi_remix.volume.moving import MovingVolume
+
+    frame = open_sequence(generate(tmp_path / "room", frames=1, width=320, height=240))[0]
+    cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[3072, 1024, 512]"])
+    volume = MovingVolume(cfg.moving_volume, frame.gt_pose[:3, 3])
+    volume.integrate(frame.depth, frame.rgb, frame.intrinsics, frame.gt_pose)
+    coarse = CoarseGrid(cfg.coarse)
+    coarse.integrate(0, frame.depth, frame.rgb, frame.intrinsics, frame.gt_pose)
+    tracker = Tracker(cfg.tracking, template_cache=tmp_path)
+    rng = np.random.default_rng(1)
+    errors = []
+    for _ in range(4):
+        shift, axis = rng.normal(size=3), rng.normal(size=3)
+        start = frame.gt_pose.copy()  # rotate about the camera centre, then shift it
+        start[:3, :3] = so3_exp(axis * np.radians(5) / np.linalg.norm(axis)) @ start[:3, :3]
+        start[:3, 3] += 0.05 * shift / np.linalg.norm(shift)
+        assert pose_error(start, frame.gt_pose)[0] == pytest.approx(0.05)
+        result = tracker.track(frame, volume, start, coarse=coarse.volume)
+        assert result.ok
+        errors.append(pose_error(result.pose, frame.gt_pose))
+    errors = np.array(errors)
+    print("recovered (mm, deg):", np.round(errors * [1000, 1], 2).tolist())
+    assert errors[:, 0].max() < 0.005 and errors[:, 1].max() < 0.5
+
+
 def test_a_frame_without_depth_is_flagged(sequence, tmp_path):
     from taichi_remix.io.frame import Frame
     from taichi_remix.tracking.tracker import Tracker

@@ -4,14 +4,15 @@ A particle is the current pose perturbed by one template row scaled per dimensio
 rows read as ``[tx, ty, tz, qx, qy, qz]``, the translation is added and the rotation (the unit
 quaternion with that vector part) is left-multiplied. Its fitness is the mean |TSDF| (truncation units)
 of the frame's sampled points transformed by it, over the points that land on observed voxels
-(nearest-voxel lookups). A particle with no such point gets fitness ``inf``, so it can never win.
+(nearest-voxel lookups, or trilinear ones, which the coarse grid's wide voxels need). A particle with no
+such point gets fitness ``inf``, so it can never win.
 """
 
 import numpy as np
 import taichi as ti
 
 from ..geometry import make_pose, quat_to_matrix
-from ..volume.query import nearest_tsdf
+from ..volume.query import nearest_tsdf, trilinear
 from ..volume.sparse import SparseVolume
 
 
@@ -27,7 +28,7 @@ def particle_poses(pose: np.ndarray, rows: np.ndarray, search_size: np.ndarray) 
 @ti.kernel
 def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types.ndarray(),
                   rows: ti.types.ndarray(), size: ti.types.ndarray(), fitness: ti.types.ndarray(),
-                  counts: ti.types.ndarray()):
+                  counts: ti.types.ndarray(), interpolate: ti.template()):
     R0 = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     t0 = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
     for k in range(rows.shape[0]):  # one thread per particle, a serial loop over the points
@@ -44,7 +45,11 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
         n = 0
         for i in range(points.shape[0]):
             p = R @ ti.Vector([points[i, 0], points[i, 1], points[i, 2]]) + t
-            ok, value = nearest_tsdf(vol, p)
+            ok, value = 0, 0.0
+            if ti.static(interpolate):
+                ok, value, _grad, _rgb, _jac = trilinear(vol, p, ti.f32, False)
+            else:
+                ok, value = nearest_tsdf(vol, p)
             if ok:
                 total += ti.abs(value)
                 n += 1
@@ -53,7 +58,7 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
 
 
 def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
-                    search_size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                    search_size: np.ndarray, interpolate: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Fitness [N] and counted points [N] of every particle of ``rows`` around camera-to-world ``pose``.
 
     Args:
@@ -62,6 +67,7 @@ def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray,
         pose: 4x4 current camera-to-world pose.
         rows: [N, 6] template rows (row 0 = the current pose).
         search_size: [6] scale per dimension.
+        interpolate: trilinear instead of nearest-voxel lookups.
     """
     points = np.ascontiguousarray(points_cam, dtype=np.float32)
     rows = np.ascontiguousarray(rows, dtype=np.float32)
@@ -69,5 +75,5 @@ def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray,
     counts = np.empty(len(rows), np.int32)
     if len(rows):
         _score_kernel(vol, points.reshape(-1, 3), np.ascontiguousarray(pose, dtype=np.float32), rows,
-                      np.ascontiguousarray(search_size, dtype=np.float32), fitness, counts)
+                      np.ascontiguousarray(search_size, dtype=np.float32), fitness, counts, interpolate)
     return fitness, counts

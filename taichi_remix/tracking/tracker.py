@@ -8,6 +8,13 @@ template order); the pose moves by their fitness-gain-weighted mean step (transl
 left-multiplied) and the search size becomes ``s_c * f_mean * s_hat + min_search_size`` per dimension,
 with ``s_hat`` the normalised |mean step|. When no particle improves, the search size halves (down to
 its floor), so the next template searches closer.
+
+Three departures from the authors' code, each measured on recovering a 5 cm / 5 degree offset
+(tests/test_tracking_tracker.py): points a particle loses relative to the current pose count as fully
+truncated (otherwise pushing points behind the surface wins); the last ``trilinear_iterations`` use
+trilinear lookups (nearest-voxel scores cannot resolve below half a voxel); and a start pose that fits
+badly is first searched against the coarse grid, whose 20 cm band still sees offsets beyond the fine
+volume's 3 cm.
 """
 
 from dataclasses import dataclass
@@ -54,21 +61,44 @@ class Tracker:
         self.cfg = cfg
         self.templates = templates(tuple(cfg.pst_sizes), cfg.templates_per_size, template_cache)
 
-    def track(self, frame: Frame, volume: SparseVolume, init_pose: np.ndarray) -> TrackResult:
-        """Estimate the camera-to-world pose of ``frame``, starting from ``init_pose``."""
+    def track(self, frame: Frame, volume: SparseVolume, init_pose: np.ndarray,
+              coarse: SparseVolume | None = None) -> TrackResult:
+        """Estimate the camera-to-world pose of ``frame``, starting from ``init_pose``.
+
+        When ``coarse`` (the coarse grid) is given and the start pose fits the fine volume worse than
+        ``coarse_stage_fitness``, the search first runs ``coarse_iterations`` against the coarse grid,
+        whose wide truncation still sees offsets the fine volume's band cannot.
+        """
         cfg = self.cfg
         pose = np.array(init_pose, dtype=np.float64)
-        size = np.full(6, cfg.init_search_size)
-        fitness, count = np.inf, 0
-        for k in range(cfg.iterations):
+        check = sample_points(frame, cfg.pixel_strides[-1], 0)
+        if len(check) == 0:
+            return TrackResult(pose, np.inf, 0, np.full(6, cfg.init_search_size), False)
+        start_fitness = _fitness(volume, check, pose)[0]
+        if coarse is not None and cfg.coarse_iterations > 0 and not start_fitness <= cfg.coarse_stage_fitness:
+            pose, _ = self._search(frame, coarse, pose, cfg.coarse_init_search_size, cfg.coarse_iterations,
+                                   cfg.coarse_scale_coefficient, interpolate=True)
+        pose, size = self._search(frame, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
+        fitness, count = _fitness(volume, check, pose)
+        ok = count >= cfg.min_valid_points and fitness <= cfg.max_fitness
+        return TrackResult(pose, fitness, count, size, ok)
+
+    def _search(self, frame: Frame, volume: SparseVolume, pose: np.ndarray, init_size: float,
+                iterations: int, scale: float, interpolate: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``iterations`` steps of the randomized search from ``pose``; returns the pose and the search size.
+
+        Lookups are trilinear when ``interpolate`` and in the last ``trilinear_iterations``, nearest-voxel
+        (cheaper, but blind below half a voxel) otherwise.
+        """
+        cfg = self.cfg
+        size = np.full(6, init_size)
+        refine_from = iterations - cfg.trilinear_iterations
+        for k in range(iterations):
             n_particles = cfg.pst_sizes[k % len(cfg.pst_sizes)]
             rows = self.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
-            stride = cfg.pixel_strides[k % len(cfg.pixel_strides)]
-            points = sample_points(frame, stride, k)
-            if len(points) == 0:
-                break
-            fit, counts = score_particles(volume, points, pose, rows, size)
-            fitness, count = float(fit[0]), int(counts[0])
+            points = sample_points(frame, cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
+            fit, counts = score_particles(volume, points, pose, rows, size, interpolate or k >= refine_from)
+            fit = _penalise_lost_points(fit, counts)
             better = np.flatnonzero((fit < fit[0]) & (counts >= 0.5 * counts[0]) & (counts > 0))
             better = better[: cfg.max_advanced]
             if len(better) == 0:
@@ -79,9 +109,24 @@ class Tracker:
             pose = particle_poses(pose, step_rows[None], size)[0]
             step = np.abs(step_rows * size)
             s_hat = step / max(float(np.linalg.norm(step)), 1e-12)
-            size = cfg.scale_coefficient * float(np.mean(fit[better])) * s_hat + cfg.min_search_size
-        final_points = sample_points(frame, cfg.pixel_strides[-1], 0)
-        fit, counts = score_particles(volume, final_points, pose, np.zeros((1, 6), np.float32), size)
-        fitness, count = float(fit[0]), int(counts[0])
-        ok = count >= cfg.min_valid_points and fitness <= cfg.max_fitness
-        return TrackResult(pose, fitness, count, size, ok)
+            size = scale * float(np.mean(fit[better])) * s_hat + cfg.min_search_size
+        return pose, size
+
+
+def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray,
+             interpolate: bool = False) -> tuple[float, int]:
+    """Fitness and counted points of ``points`` (camera frame) at ``pose``."""
+    fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6), interpolate)
+    return float(fit[0]), int(counts[0])
+
+
+def _penalise_lost_points(fitness: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Fitness with every point a particle sees fewer than the current pose (row 0) counted as |TSDF| = 1.
+
+    The mean over observed points alone rewards poses that push points off the observed surface (behind
+    it, into unobserved voxels): a frame shifted by the truncation along the view then fits well.
+    """
+    ref = counts[0]
+    lost = np.maximum(ref - counts, 0)
+    with np.errstate(invalid="ignore"):
+        return np.where(counts > 0, (fitness * counts + lost) / np.maximum(counts, ref), np.inf).astype(np.float32)

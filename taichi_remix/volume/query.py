@@ -21,7 +21,7 @@ def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.templat
 
     Colour and its Jacobian are computed only when ``with_color`` (and the volume has colour).
     """
-    g = x / vol.voxel_size
+    g = x * (1.0 / vol.voxel_size)
     base = ti.floor(g, ti.i32)
     f = g - base
     valid = 1
@@ -32,8 +32,8 @@ def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.templat
     for c in ti.static(range(8)):
         off = ti.Vector([(c >> 2) & 1, (c >> 1) & 1, c & 1])
         voxel = base + off
-        if vol.is_observed(voxel):
-            s = vol.slot(voxel)
+        s = vol.slot(voxel)
+        if vol.in_window(vol.block_of(voxel)) and vol.fields.weight[s] > 0:
             wa = ti.Vector([f[a] if off[a] else 1.0 - f[a] for a in ti.static(range(3))])
             sgn = ti.Vector([1.0 if off[a] else -1.0 for a in ti.static(range(3))])
             w = wa[0] * wa[1] * wa[2]

@@ -98,23 +98,18 @@ class SparseVolume:
     @ti.func
     def slot(self, voxel):
         """Field index of world voxel index ``voxel`` (ring addressing)."""
-        n = self.fields.ring_blocks * BLOCK
-        return ti.Vector([voxel[0] % n, voxel[1] % n, voxel[2] % n])
+        return voxel & (self.fields.ring_blocks * BLOCK - 1)  # floor-mod by a power of two
 
     @ti.func
     def block_of(self, voxel):
-        return ti.Vector([ti.floor(voxel[0] / BLOCK, ti.i32), ti.floor(voxel[1] / BLOCK, ti.i32),
-                          ti.floor(voxel[2] / BLOCK, ti.i32)])
+        return voxel >> 3  # arithmetic shift: floor division by BLOCK = 8
 
     @ti.func
     def is_observed(self, voxel) -> ti.i32:
         """Whether world voxel ``voxel`` lies in the window, in an allocated block, with weight > 0."""
         ok = 0
         if self.in_window(self.block_of(voxel)):
-            s = self.slot(voxel)
-            if ti.is_active(self.fields.block_snode, s // BLOCK):
-                if self.fields.weight[s] > 0:
-                    ok = 1
+            ok = self.fields.weight[self.slot(voxel)] > 0  # an unallocated block reads as weight 0
         return ok
 
     # ----- integration ------------------------------------------------------------------------------
