@@ -36,7 +36,7 @@ class TrackingConfig:
     pst_sizes: tuple[int, ...] = (10240, 3072, 1024)
     """Particle-swarm-template sizes, cycled by iteration k as pst_sizes[k % len]."""
     pixel_strides: tuple[int, ...] = (32, 16, 8)
-    """Pixel strides of the frame points scored per iteration, cycled like pst_sizes."""
+    """Pixel strides of the frame points scored per iteration (at 640 px width, scaled), cycled like pst_sizes."""
     templates_per_size: int = 3
     """Distinct templates of each size, rotated across iterations."""
     init_search_size: float = 0.02

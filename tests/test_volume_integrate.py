@@ -20,6 +20,8 @@ def make_volume(voxel=0.02, trunc=0.06, max_weight=np.inf, color=True):
 def reference_update(blocks, frames, touched, voxel, trunc, max_weight):
     """NumPy projective TSDF fusion of ``frames`` into the voxels of ``blocks``, each frame updating the
     blocks it touched (the rule of the Taichi kernels)."""
+    from taichi_remix.volume.sparse import BEHIND_BAND
+
     idx = (blocks.coords[:, None, None, None, :] * 8
            + np.stack(np.meshgrid(*[np.arange(8)] * 3, indexing="ij"), -1)[None])
     x = idx.reshape(-1, 3) * voxel
@@ -45,9 +47,10 @@ def reference_update(blocks, frames, touched, voxel, trunc, max_weight):
         d = np.zeros(len(x))
         d[inside] = depth[vi, ui]
         sdf = d - z
-        upd = inside & (d > 0) & (sdf >= -trunc) & np.repeat(in_frame, 512)
-        ambiguous |= inside & (d > 0) & ((np.abs(sdf + trunc) < 1e-5) | (np.abs(np.abs(sdf) - trunc) < 1e-5))
-        obs = np.minimum(1.0, sdf / trunc)
+        upd = inside & (d > 0) & (sdf >= -BEHIND_BAND * trunc) & np.repeat(in_frame, 512)
+        ambiguous |= inside & (d > 0) & ((np.abs(sdf + BEHIND_BAND * trunc) < 1e-5)
+                                         | (np.abs(np.abs(sdf) - trunc) < 1e-5))
+        obs = np.clip(sdf / trunc, -1.0, 1.0)
         tsdf[upd] = (tsdf[upd] * weight[upd] + obs[upd]) / (weight[upd] + 1)
         weight[upd] = np.minimum(weight[upd] + 1, max_weight)
         band = upd & (np.abs(sdf) < trunc)

@@ -2,7 +2,7 @@
 update, RemixFusion appendix "Camera Tracking").
 
 Per iteration k the template of size ``pst_sizes[k % 3]`` is scored on the frame's pixels sampled with
-stride ``pixel_strides[k % 3]`` (the offset shifts each iteration). Particles that fit better than the
+stride ``pixel_strides[k % 3]`` (at 640 px width; the offset shifts each iteration). Particles that fit better than the
 current pose, and see at least half as many points, form the advanced set (at most ``max_advanced``, in
 template order); the pose moves by their fitness-gain-weighted mean step (translation added, rotation
 left-multiplied) and the search size becomes ``s_c * f_mean * s_hat + min_search_size`` per dimension,
@@ -46,10 +46,15 @@ class TrackResult:
 
 
 def sample_points(frame: Frame, stride: int, offset: int) -> np.ndarray:
-    """Camera-frame points [M, 3] of the valid-depth pixels on a ``stride`` grid shifted by ``offset``."""
-    o = offset % stride
-    depth = frame.depth[o::stride, o::stride]
-    rays = pixel_rays(frame.intrinsics)[o::stride, o::stride]
+    """Camera-frame points [M, 3] of the valid-depth pixels on a grid shifted by ``offset``.
+
+    ``stride`` is the pixel stride at 640 pixels of width, scaled to the frame's width, so a frame
+    yields about as many points as the paper's 640x480 frames at any resolution.
+    """
+    step = max(1, round(stride * frame.intrinsics.width / 640))
+    o = offset % step
+    depth = frame.depth[o::step, o::step]
+    rays = pixel_rays(frame.intrinsics)[o::step, o::step]
     valid = depth > 0
     return rays[valid] * depth[valid, None]
 

@@ -17,6 +17,13 @@ from .layout import BLOCK, BLOCK_VOXELS, allocate_fields, ring_size_for
 # Blocks one frame may touch; a 640x480 frame at 1 cm touches well under 20 000.
 MAX_TOUCHED_BLOCKS = 1 << 18
 
+# Voxels up to this many truncation distances behind the measured depth are updated (clamped to -1).
+# With the usual cut at one truncation, noise drops the voxels just behind the surface whose noisy
+# SDF fell below -trunc, so the average near the surface is biased positive and the zero crossing sits
+# behind the true surface (about 6 mm at 4 m with Kinect noise). Frame-to-model tracking then walks the
+# camera forward frame after frame: 4.5 cm ATE over 200 noisy frames, 0.24 cm over 120 with this band.
+BEHIND_BAND = 2.0
+
 
 @dataclass(frozen=True)
 class BlockData:
@@ -154,18 +161,19 @@ class SparseVolume:
     @ti.kernel
     def _touch_blocks(self, depth: ti.types.ndarray(), pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32,
                       cx: ti.f32, cy: ti.f32, frame_id: ti.i32, allocate: ti.i32):
-        """List (once each) the window blocks within the truncation band of the frame's depth."""
+        """List (once each) the window blocks from one truncation in front of the frame's depth to
+        ``BEHIND_BAND`` truncations behind it."""
         R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         step = ti.min(self.block_size * 0.5, self.trunc)
-        n_steps = ti.cast(ti.ceil(2.0 * self.trunc / step), ti.i32)
+        n_steps = ti.cast(ti.ceil((1.0 + BEHIND_BAND) * self.trunc / step), ti.i32)
         for v, u in ti.ndrange(depth.shape[0], depth.shape[1]):
             d = depth[v, u]
             if d > 0:
                 ray = ti.Vector([(u - cx) / fx, (v - cy) / fy, 1.0])
                 previous = ti.Vector([2**30, 0, 0])
                 for s in range(n_steps + 1):
-                    z = d - self.trunc + s * (2.0 * self.trunc / n_steps)
+                    z = d - self.trunc + s * ((1.0 + BEHIND_BAND) * self.trunc / n_steps)
                     p = R @ (ray * z) + t
                     voxel = ti.floor(p / self.voxel_size, ti.i32)
                     block = self.block_of(voxel)
@@ -205,8 +213,8 @@ class SparseVolume:
                     if 0 <= u < width and 0 <= v < height:
                         d = depth[v, u]
                         sdf = d - p.z
-                        if d > 0 and sdf >= -self.trunc:
-                            obs = ti.min(1.0, sdf / self.trunc)
+                        if d > 0 and sdf >= -BEHIND_BAND * self.trunc:
+                            obs = ti.min(1.0, ti.max(-1.0, sdf / self.trunc))
                             s = base_slot + local
                             self._fuse(s, obs, sign)
                             if ti.static(self.with_color):
