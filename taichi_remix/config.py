@@ -53,8 +53,12 @@ class TrackingConfig:
     """A frame with fewer valid sampled depth points than this is flagged as untracked."""
     max_fitness: float = 0.5
     """A frame whose final fitness (mean |TSDF| in truncation units) exceeds this is flagged as lost."""
-    trilinear_iterations: int = 3
-    """The last iterations score with trilinear instead of nearest-voxel lookups (sub-voxel accuracy)."""
+    early_stop: bool = True
+    """Stop the search before ``iterations`` once it converged (the paper always runs all of them)."""
+    stop_gain: float = 0.01
+    """Converged: a whole template cycle lowered the fitness by less than this fraction."""
+    refine_iterations: int = 5
+    """Gauss-Newton steps on the trilinear TSDF after the search (sub-voxel accuracy; 0 = off)."""
     coarse_stage_fitness: float = 0.5
     """Search the coarse grid first when the start pose fits the moving volume worse than this."""
     coarse_iterations: int = 10

@@ -27,3 +27,13 @@ def taichi_backend():
 
     arch = os.environ.get("TAICHI_REMIX_TEST_ARCH", "cpu")
     return init_backend(arch, threads=int(os.environ.get("TAICHI_REMIX_TEST_THREADS", "2")), debug=arch == "cpu")
+
+
+@pytest.fixture(scope="session")
+def taichi_release_backend():
+    """Taichi without debug checks, for long end-to-end runs in their own (forked) process: debug mode
+    makes kernels several times slower, and the unit tests already run every kernel with bounds checks."""
+    from taichi_remix.backend import init_backend
+
+    arch = os.environ.get("TAICHI_REMIX_TEST_ARCH", "cpu")
+    return init_backend(arch, threads=int(os.environ.get("TAICHI_REMIX_TEST_THREADS", "2")), debug=False)

@@ -34,3 +34,21 @@ def test_tracked_run_writes_the_trajectory_and_stays_on_ground_truth(tmp_path, t
     assert len(rows) == 26 and all(r.split(",")[4] == "1" for r in rows[1:])
     for name in ("mesh.ply", "mesh_coarse.ply", "config.yaml", "timings.csv"):
         assert (run / name).is_file()
+
+
+@pytest.mark.slow
+def test_200_noisy_frames_are_tracked_within_2cm(tmp_path, taichi_release_backend):
+    """The issue's acceptance run: 200 frames at 320x240 with Kinect-like noise, default (full) tracking."""
+    from taichi_remix.config import load_config
+    from taichi_remix.eval.ate import ate
+    from taichi_remix.io.sequence import open_sequence
+    from taichi_remix.pipeline import ExplicitPipeline
+
+    seq = open_sequence(generate(tmp_path / "seq", frames=200, width=320, height=240, noise="kinect"))
+    pipeline = ExplicitPipeline.from_config(load_config(config="synthetic"))
+    pipeline.run(seq)
+    gt = np.array([f.gt_pose for f in seq])
+    error = ate(pipeline.timestamps, pipeline.poses, pipeline.timestamps, gt)
+    print(f"ATE {100 * error.rmse:.2f} cm (max {100 * error.max:.2f} cm), flagged {pipeline.flagged()}")
+    assert not pipeline.flagged()
+    assert error.rmse < 0.02

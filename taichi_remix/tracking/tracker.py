@@ -2,19 +2,20 @@
 update, RemixFusion appendix "Camera Tracking").
 
 Per iteration k the template of size ``pst_sizes[k % 3]`` is scored on the frame's pixels sampled with
-stride ``pixel_strides[k % 3]`` (at 640 px width; the offset shifts each iteration). Particles that fit better than the
-current pose, and see at least half as many points, form the advanced set (at most ``max_advanced``, in
-template order); the pose moves by their fitness-gain-weighted mean step (translation added, rotation
-left-multiplied) and the search size becomes ``s_c * f_mean * s_hat + min_search_size`` per dimension,
-with ``s_hat`` the normalised |mean step|. When no particle improves, the search size halves (down to
-its floor), so the next template searches closer.
+stride ``pixel_strides[k % 3]`` (at 640 px width; the offset shifts each iteration). Particles that fit
+better than the current pose, and see at least half as many points, form the advanced set (at most
+``max_advanced``, in template order); the pose moves by their fitness-gain-weighted mean step
+(translation added, rotation left-multiplied) and the search size becomes
+``s_c * f_mean * s_hat + min_search_size`` per dimension, with ``s_hat`` the normalised |mean step|.
+When no particle improves, the search size halves (down to its floor), so the next template searches
+closer.
 
-Three departures from the authors' code, each measured on recovering a 5 cm / 5 degree offset
-(tests/test_tracking_tracker.py): points a particle loses relative to the current pose count as fully
-truncated (otherwise pushing points behind the surface wins); the last ``trilinear_iterations`` use
-trilinear lookups (nearest-voxel scores cannot resolve below half a voxel); and a start pose that fits
-badly is first searched against the coarse grid, whose 20 cm band still sees offsets beyond the fine
-volume's 3 cm.
+Three departures from the authors' code, each measured (tests/test_tracking_tracker.py and the note of
+issue 4): points a particle loses relative to the current pose count as fully truncated (otherwise
+pushing points behind the surface wins); a few Gauss-Newton steps on the trilinear TSDF finish the
+search (:mod:`.refine`: nearest-voxel scores cannot resolve below half a voxel, and the search's last
+steps jitter with the depth noise); and a start pose that fits badly is first searched against the
+coarse grid, whose 20 cm band still sees offsets beyond the fine volume's 3 cm.
 """
 
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from ..geometry import pixel_rays
 from ..io.frame import Frame
 from ..volume.sparse import SparseVolume
 from .pst import templates
+from .refine import refine_pose
 from .score import particle_poses, score_particles
 
 
@@ -84,6 +86,7 @@ class Tracker:
             pose, _ = self._search(frame, coarse, pose, cfg.coarse_init_search_size, cfg.coarse_iterations,
                                    cfg.coarse_scale_coefficient, interpolate=True)
         pose, size = self._search(frame, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
+        pose = refine_pose(volume, check, pose, cfg.refine_iterations)
         fitness, count = _fitness(volume, check, pose)
         ok = count >= cfg.min_valid_points and fitness <= cfg.max_fitness
         return TrackResult(pose, fitness, count, size, ok)
@@ -92,18 +95,21 @@ class Tracker:
                 iterations: int, scale: float, interpolate: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``iterations`` steps of the randomized search from ``pose``; returns the pose and the search size.
 
-        Lookups are trilinear when ``interpolate`` and in the last ``trilinear_iterations``, nearest-voxel
-        (cheaper, but blind below half a voxel) otherwise.
+        Lookups are trilinear when ``interpolate`` (the coarse grid's wide voxels need it), else nearest-voxel.
         """
         cfg = self.cfg
         size = np.full(6, init_size)
-        refine_from = iterations - cfg.trilinear_iterations
+        cycle = len(cfg.pst_sizes)
+        current = []  # fitness of the current pose per iteration (same template and stride every cycle)
         for k in range(iterations):
             n_particles = cfg.pst_sizes[k % len(cfg.pst_sizes)]
             rows = self.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
             points = sample_points(frame, cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
-            fit, counts = score_particles(volume, points, pose, rows, size, interpolate or k >= refine_from)
+            fit, counts = score_particles(volume, points, pose, rows, size, interpolate)
             fit = _penalise_lost_points(fit, counts)
+            current.append(float(fit[0]))
+            if cfg.early_stop and k >= 2 * cycle - 1 and current[k] > (1.0 - cfg.stop_gain) * current[k - cycle]:
+                break  # a whole template cycle gained less than stop_gain: converged (or stuck)
             better = np.flatnonzero((fit < fit[0]) & (counts >= 0.5 * counts[0]) & (counts > 0))
             better = better[: cfg.max_advanced]
             if len(better) == 0:

@@ -1,0 +1,75 @@
+"""Sub-voxel refinement of a tracked pose: Gauss-Newton on the trilinear TSDF (direct SDF alignment).
+
+The particle search scores nearest-voxel lookups, which cannot tell poses apart below about half a
+voxel, and its last steps jitter with the depth noise (each step is a weighted mean of a few improving
+particles). A few Gauss-Newton steps that minimise the Huber cost of the trilinear TSDF at the frame's
+points, with its analytic gradient, use every point at once: on noisy frames they reach the noise
+floor that the search only wanders around.
+
+The update has the tracker's convention: translation added, rotation left-multiplied about the camera
+centre, so a world point ``x = R p + t`` moves by ``delta + omega x (R p)``.
+"""
+
+import numpy as np
+import torch
+
+from ..geometry import so3_exp
+from ..volume.query import query_with_gradients
+from ..volume.sparse import SparseVolume
+
+
+def _residuals(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray):
+    """(rotated points R p [M, 3], TSDF [M], gradient [M, 3], valid [M]) at ``pose``."""
+    rotated = points_cam @ pose[:3, :3].T
+    world = torch.from_numpy(np.ascontiguousarray(rotated + pose[:3, 3], dtype=np.float32))
+    tsdf, grad, _, _, valid = query_with_gradients(volume, world)
+    return rotated, tsdf.numpy().astype(np.float64), grad.numpy().astype(np.float64), valid.numpy()
+
+
+def _cost(tsdf: np.ndarray, valid: np.ndarray, reference: int, huber: float) -> float:
+    """Mean Huber cost, points lost relative to ``reference`` counting as fully truncated (as in the search)."""
+    r = np.abs(tsdf[valid])
+    rho = np.where(r < huber, 0.5 * r * r, huber * (r - 0.5 * huber))
+    lost = max(reference - len(r), 0)
+    return float((rho.sum() + lost * huber * (1.0 - 0.5 * huber)) / max(len(r), reference, 1))
+
+
+def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, iterations: int,
+                huber: float = 0.3, damping: float = 1e-3) -> np.ndarray:
+    """Refine camera-to-world ``pose`` by at most ``iterations`` damped Gauss-Newton steps.
+
+    Args:
+        volume: the volume tracked against.
+        points_cam: [M, 3] camera-frame points of the frame.
+        pose: 4x4 start pose (the search's result).
+        iterations: Gauss-Newton steps; a step that does not lower the cost is rejected and ends the loop.
+        huber: Huber threshold in truncation units.
+        damping: Levenberg-Marquardt damping relative to the diagonal.
+    """
+    pose = np.array(pose, dtype=np.float64)
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    if iterations <= 0 or len(points_cam) == 0:
+        return pose
+    rotated, tsdf, grad, valid = _residuals(volume, points_cam, pose)
+    reference = int(valid.sum())
+    cost = _cost(tsdf, valid, reference, huber)
+    for _ in range(iterations):
+        use = valid & (np.abs(tsdf) < 1.0)
+        if use.sum() < 6:
+            break
+        g, r = grad[use], tsdf[use]
+        J = np.concatenate([g, np.cross(rotated[use], g)], axis=1)  # d tsdf / d (delta, omega)
+        w = np.where(np.abs(r) < huber, 1.0, huber / np.abs(r))
+        H = J.T @ (w[:, None] * J)
+        H[np.diag_indices(6)] *= 1.0 + damping
+        step = -np.linalg.solve(H, J.T @ (w * r))
+        candidate = pose.copy()
+        candidate[:3, :3] = so3_exp(step[3:]) @ pose[:3, :3]
+        candidate[:3, 3] = pose[:3, 3] + step[:3]
+        c_rotated, c_tsdf, c_grad, c_valid = _residuals(volume, points_cam, candidate)
+        c_cost = _cost(c_tsdf, c_valid, reference, huber)
+        if not c_cost < cost:
+            break
+        pose, cost = candidate, c_cost
+        rotated, tsdf, grad, valid = c_rotated, c_tsdf, c_grad, c_valid
+    return pose
