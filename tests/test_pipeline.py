@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from taichi_remix.cli.main import cli
+
 from taichi_remix.eval.ate import ate_from_files
 from taichi_remix.io.trajectory import read_tum
 from taichi_remix.synth import generate

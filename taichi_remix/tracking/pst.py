@@ -72,7 +72,7 @@ def load_template(size: int, index: int, cache_dir: Path | None = None) -> np.nd
         os.makedirs(folder, exist_ok=True)
         with atomic_path(path) as tmp:
             np.save(tmp, template)
-    except Exception:  # an unwritable cache only costs the rebuild next time
+    except OSError:  # an unwritable cache only costs the rebuild next time
         pass
     return template
 
