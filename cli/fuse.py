@@ -16,14 +16,19 @@ ATE_EVERY = 10  # frames between running-ATE updates on the progress line
               help="Track every frame against the moving volume, or fuse at the ground-truth poses.")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Run folder (default: a new timestamped folder under ./runs).")
+@click.option("--residual", type=click.Choice(["on", "off"]), default="off", show_default=True,
+              help="on: learn the mixed field (coarse grid + residual network, when residual.enabled) and "
+                   "mesh it into mesh.ply; off: mesh.ply from the fine TSDF volume (the explicit result).")
 @sequence_options
 @config_options
 @click.pass_context
-def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, preset: str | None,
+def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: str, preset: str | None,
          config_file: str | None, overrides: tuple[str, ...], **seq_options) -> None:
     """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame), mesh.ply
-    (fine TSDF at the moving volume's voxel size), mesh_coarse.ply (the coarse grid), config.yaml,
-    tracking.csv (per-frame fitness, valid points, flags, final search size) and timings.csv.
+    (fine TSDF at the moving volume's voxel size, or with --residual on the mixed field),
+    mesh_coarse.ply (the coarse grid), config.yaml, tracking.csv (per-frame fitness, valid points,
+    flags, final search size), timings.csv and, with --residual on, checkpoint/residual.pt (network
+    and optimiser state) and mapping.csv (milliseconds and loss of every mapping step).
 
     \b
     Example:
@@ -54,11 +59,37 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, preset: st
                  f"preset {preset or 'default'}, config {config_name or 'none'}, overrides {list(overrides)}")
     gt = [(r.timestamp, r.gt_pose) for r in sequence.records if r.gt_pose is not None]
     gt_t, gt_T = (np.array([t for t, _ in gt]), np.array([T for _, T in gt])) if gt else (None, None)
+    mapping_on = residual == "on" and cfg.residual.enabled
+    if residual == "on" and not cfg.residual.enabled:
+        warn("--residual on, but residual.enabled is false in the config: no mixed field is learned")
+    mapping = None
+    status = {}
+
+    def show(bar):
+        bar.set_postfix_str(", ".join(status.values()), refresh=False)
+
+    def map_frame(frame, pose, bar):
+        nonlocal mapping
+        if not mapping_on:
+            return
+        if mapping is None:
+            from taichi_remix.mapping.mapper import OnlineMapping
+
+            mapping = OnlineMapping(cfg, (pipeline.fusion if pipeline else fusion_box[0]).coarse)
+        losses = mapping.on_frame(frame, pose)
+        every = cfg.system.checkpoint_every * cfg.mapping.keyframe_every  # checkpoint_every counts keyframes
+        if mapping.mapper is not None and every > 0 and frame.index > 0 and frame.index % every == 0:
+            mapping.mapper.save(run / "checkpoint" / "residual.pt")
+        if losses is not None:
+            status["map"] = f"map loss {losses['total']:.4f} ({mapping.ms_per_step:.0f} ms/step)"
+            show(bar)
+
+    fusion_box = []
+    pipeline = None
 
     with tqdm(total=len(sequence), unit="frame", desc="fuse", file=sys.stderr, leave=False) as bar:
         if poses == "gt":
-            pipeline = None
-            fusion = _fuse_ground_truth(cfg, sequence, bar)
+            fusion = _fuse_ground_truth(cfg, sequence, bar, fusion_box, map_frame)
             stamps = np.array([t.timestamp for t in fusion.timings])
             trajectory = np.array([r.gt_pose for r in sequence.records if r.gt_pose is not None])
         else:
@@ -66,10 +97,13 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, preset: st
 
             def progress(tracked, frame):
                 bar.update(1)
+                if tracked.ok:
+                    map_frame(frame, tracked.pose, bar)
                 if gt and len(pipeline.frames) % ATE_EVERY == 0 and len(pipeline.frames) >= 3:
                     try:
                         err = ate(pipeline.timestamps, pipeline.poses, gt_t, gt_T).rmse
-                        bar.set_postfix_str(f"ATE {100 * err:.2f} cm, flagged {len(pipeline.flagged())}")
+                        status["ate"] = f"ATE {100 * err:.2f} cm, flagged {len(pipeline.flagged())}"
+                        show(bar)
                     except ValueError:
                         pass
 
@@ -78,7 +112,16 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, preset: st
         elapsed = bar.format_dict["elapsed"]
 
     write_tum(run / "traj.txt", stamps, trajectory)
-    fine = extract_mesh(fusion.fine)
+    if mapping is not None and mapping.field is not None:
+        from taichi_remix.mapping.mesh import mixed_mesh
+
+        fine = mixed_mesh(mapping.field)
+        mapping.mapper.save(run / "checkpoint" / "residual.pt")
+        write_text_atomic(run / "mapping.csv", mapping.csv())
+        click.echo(f"mapping: {mapping.mapper.steps} steps, median {mapping.ms_per_step:.0f} ms/step, "
+                   f"last loss {mapping.mapper.last.get('total', float('nan')):.5f}")
+    else:
+        fine = extract_mesh(fusion.fine)
     write_ply(run / "mesh.ply", fine.vertices, fine.faces, fine.colors)
     coarse = extract_mesh(fusion.coarse.volume)
     write_ply(run / "mesh_coarse.ply", coarse.vertices, coarse.faces, coarse.colors)
@@ -98,12 +141,20 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, preset: st
             click.echo(f"ATE RMSE {100 * result.rmse:.2f} cm over {result.matched} frames")
     click.echo(f"wrote {run}: traj.txt, mesh.ply ({len(fine.faces)} faces), mesh_coarse.ply "
                f"({len(coarse.faces)} faces), config.yaml, timings.csv"
-               + (", tracking.csv" if pipeline is not None else ""))
+               + (", tracking.csv" if pipeline is not None else "")
+               + (", mapping.csv, checkpoint/residual.pt" if mapping is not None and mapping.mapper else ""))
 
 
-def _fuse_ground_truth(cfg, sequence, bar):
+def _fuse_ground_truth(cfg, sequence, bar, fusion_box, map_frame):
     from taichi_remix.fusion import KnownPoseFusion
 
     fusion = KnownPoseFusion.from_config(cfg)
-    fusion.fuse_ground_truth(sequence, progress=lambda frame: bar.update(1))
+    fusion_box.append(fusion)
+
+    def progress(frame):
+        bar.update(1)
+        if frame.gt_pose is not None:
+            map_frame(frame, frame.gt_pose, bar)
+
+    fusion.fuse_ground_truth(sequence, progress=progress)
     return fusion

@@ -1,0 +1,7 @@
+"""The mixed map of RemixFusion: keyframe ray database, coarse + residual field, mapper, meshes.
+
+- `keyframes`: :class:`KeyframeDatabase` (5 % of each keyframe's pixels as rays, poses kept apart).
+- `field`: :class:`MixedField` (coarse trilinear TSDF/RGB + residual network, differentiable in points).
+- `mapper`: :class:`Mapper` (one Adam step over rays) and :class:`OnlineMapping` (the run's schedule).
+- `mesh`: :func:`mixed_mesh` (marching cubes near the coarse surface) and :func:`render_view`.
+"""

@@ -1,0 +1,125 @@
+"""The mixed field of RemixFusion: coarse explicit TSDF/RGB (trilinear, Taichi) + learned residual (torch).
+
+``tsdf(p) = clamp(coarse(p) * c_trunc / tr, -1, 1) + residual(p)`` and ``rgb(p) = coarse_rgb(p) +
+residual_rgb(p)``, the TSDF in units of the residual's truncation ``tr`` (``residual.trunc``).
+
+Unobserved coarse points (a trilinear corner without weight): the coarse base there is TSDF 1 (free /
+unknown) and colour 0, which is what :func:`~taichi_remix.volume.query.query` returns; they are *not*
+masked from the losses, so the residual can still add surface the coarse grid missed (at 10 cm the grid
+misses thin structures; a keyframe ray always has an observed depth). Their coarse gradient is zero.
+
+Scene bound: the hash grid is unbounded (world coordinates hashed directly), only OneBlob and the
+coarsest hash level need a box. While streaming we do not know the scene's extent, so the box is fixed
+at creation: a cube of half-size ``half_extent`` (default ``mapping.far``, the farthest depth that is
+sampled) around the first camera's centre. OneBlob clamps outside it, so a camera that leaves the box
+still works, with coarser positional encoding out there.
+"""
+
+import contextlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..config import Config
+from ..nn.decoder import ResidualField
+from ..volume.coarse import CoarseGrid
+from ..volume.query import query
+
+
+@dataclass(frozen=True)
+class FieldValues:
+    """The mixed field at N points."""
+
+    tsdf: Tensor
+    """[N] TSDF in truncation units of ``residual.trunc``."""
+    rgb: Tensor
+    """[N, 3] colour."""
+    coarse_tsdf: Tensor
+    """[N] the coarse base (rescaled and clamped; 1 where unobserved)."""
+    coarse_valid: Tensor
+    """[N] bool, the coarse grid observed all 8 corners."""
+
+
+def scene_box(centre: np.ndarray, half_extent: float) -> tuple[Tensor, Tensor]:
+    """[3] min and max corners of a cube around ``centre``."""
+    c = torch.as_tensor(np.asarray(centre, dtype=np.float32))
+    return c - half_extent, c + half_extent
+
+
+class MixedField(torch.nn.Module):
+    """Coarse grid + residual network, as one differentiable function of world points.
+
+    Args:
+        coarse: the coarse grid (queried live: what it fuses later is seen at once).
+        network: the residual, or None for the coarse-only field.
+        trunc: the residual's truncation ``tr`` in metres.
+        network_only: drop the coarse base (the network learns everything: the ablation).
+    """
+
+    def __init__(self, coarse: CoarseGrid | None, network: ResidualField | None, trunc: float,
+                 network_only: bool = False):
+        super().__init__()
+        if network is None and (network_only or coarse is None):
+            raise ValueError("a field needs a coarse base, a network, or both")
+        self.coarse = coarse
+        self.network = network
+        self.trunc = float(trunc)
+        self.network_only = bool(network_only)
+
+    @classmethod
+    def from_config(cls, cfg: Config, coarse: CoarseGrid, centre: np.ndarray, residual: bool = True,
+                    network_only: bool = False, half_extent: float | None = None) -> "MixedField":
+        """The field of a run whose first camera sits at ``centre`` (see the module note on the box)."""
+        network = None
+        if residual or network_only:
+            lo, hi = scene_box(centre, cfg.mapping.far if half_extent is None else half_extent)
+            network = ResidualField.from_config(cfg.residual, lo, hi)
+        return cls(coarse, network, cfg.residual.trunc, network_only)
+
+    @property
+    def has_network(self) -> bool:
+        return self.network is not None
+
+    def coarse_base(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(tsdf [N] rescaled and clamped, rgb [N, 3], valid [N]), differentiable in the points."""
+        vol = self.coarse.volume
+        raw, rgb, valid = query(vol, points)
+        return (raw * (vol.trunc / self.trunc)).clamp(-1.0, 1.0), rgb, valid
+
+    def evaluate(self, points: Tensor) -> FieldValues:
+        """The field and its coarse base at world ``points`` [N, 3] (float32)."""
+        points = points.contiguous()
+        n = points.shape[0]
+        if self.network_only:
+            ones = points.new_ones(n)
+            out = self.network(points)
+            return FieldValues(out.tsdf, out.rgb, ones, torch.zeros(n, dtype=torch.bool))
+        c_tsdf, c_rgb, valid = self.coarse_base(points)
+        if self.network is None:
+            return FieldValues(c_tsdf, c_rgb, c_tsdf, valid)
+        out = self.network(points, c_tsdf, c_rgb)
+        return FieldValues(out.tsdf, out.rgb, c_tsdf, valid)
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """(tsdf [N] in truncation units, rgb [N, 3]) at world ``points`` [N, 3]."""
+        v = self.evaluate(points)
+        return v.tsdf, v.rgb
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run a block with ``n`` torch threads (None: unchanged), restoring the previous count after.
+
+    Torch at 2 threads on 2 cores is 5-15x slower than at 1 when the other core is busy; callers that
+    know better than the backend's global setting use this for one step only.
+    """
+    previous = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n:
+            torch.set_num_threads(previous)

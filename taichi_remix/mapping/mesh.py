@@ -1,0 +1,224 @@
+"""Meshes and images from the mixed field.
+
+:func:`mixed_mesh` evaluates the field on a regular grid (default 2 cm) only near the coarse surface: the
+coarse voxels with weight > 0 and ``|tsdf| < band`` (coarse truncation units) and the trilinear support
+around them (one coarse voxel each way), in bricks of 8^3 cells grouped into chunks of 8^3 bricks, so no
+tensor is larger than one chunk (65^3 points). Marching cubes (scikit-image) runs per chunk; a triangle is
+kept only when the 8 corners of its cube were evaluated; vertices on shared chunk borders are welded.
+Vertex colours come from the field's colour branch. The same code meshes the coarse-only field
+(``MixedField`` without network) at the same resolution, the fair baseline of the tests and the ablation.
+
+:func:`render_view` renders depth and colour images by volume rendering along pixel rays (two passes:
+uniform samples find the first surface crossing, then ``surface_samples`` around it are composited).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from skimage.measure import marching_cubes
+
+from ..geometry import Intrinsics, pixel_rays
+from ..nn.render import composite, render_weights, sample_depths
+from ..volume.layout import BLOCK
+from .field import MixedField, torch_threads
+
+BRICK = 8
+"""Grid cells per brick edge."""
+CHUNK_BRICKS = 8
+"""Bricks per chunk edge."""
+
+
+@dataclass(frozen=True)
+class FieldMesh:
+    vertices: np.ndarray
+    """[V, 3] float64 metres."""
+    faces: np.ndarray
+    """[F, 3] int64."""
+    colors: np.ndarray | None
+    """[V, 3] float32 in [0, 1]."""
+    evaluated: int
+    """Grid points the network was evaluated at."""
+
+
+def _eval(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray]:
+    tsdf, rgb = [], []
+    with torch.no_grad():
+        for i in range(0, len(points), batch):
+            t, c = field(torch.from_numpy(points[i:i + batch].astype(np.float32)))
+            tsdf.append(t.numpy())
+            rgb.append(c.numpy())
+    if not tsdf:
+        return np.zeros(0, np.float32), np.zeros((0, 3), np.float32)
+    return np.concatenate(tsdf), np.concatenate(rgb)
+
+
+def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """TSDF at grid points, the points that count, and how many the network saw.
+
+    With a coarse base, points the coarse grid has not observed do not count (as in
+    `taichi_remix.volume.mesh`: no surface at the seam between observed and unobserved space), and the
+    network runs only where the coarse base is inside its band (``|base| < 1``); elsewhere the TSDF is
+    the base (+-1: a residual of a whole truncation there is taken not to happen).
+    """
+    if field.network_only or field.coarse is None:
+        tsdf, _ = _eval(field, points, batch)
+        return tsdf, np.ones(len(points), bool), len(points)
+    base, valid = [], []
+    with torch.no_grad():
+        for i in range(0, len(points), 4 * batch):
+            b, _, v = field.coarse_base(torch.from_numpy(points[i:i + 4 * batch].astype(np.float32)))
+            base.append(b.numpy())
+            valid.append(v.numpy())
+    tsdf = np.concatenate(base) if base else np.zeros(0, np.float32)
+    valid = np.concatenate(valid) if valid else np.zeros(0, bool)
+    need = valid & (np.abs(tsdf) < 1.0)
+    if field.network is not None and need.any():
+        tsdf[need], _ = _eval(field, points[need], batch)
+    return tsdf, valid, int(need.sum()) if field.network is not None else 0
+
+
+def active_bricks(field: MixedField, spacing: float, band: float) -> np.ndarray:
+    """[B, 3] int64 brick coordinates (brick b covers grid points ``b * BRICK + [0, BRICK]``) to evaluate."""
+    blocks = field.coarse.volume.export_blocks()
+    if not len(blocks.coords):
+        return np.zeros((0, 3), np.int64)
+    near = (blocks.weight > 0) & (np.abs(blocks.tsdf) < band)
+    k, i, j, l = np.nonzero(near)
+    voxels = blocks.coords[k].astype(np.int64) * BLOCK + np.stack([i, j, l], 1)
+    v = field.coarse.volume.voxel_size
+    lo = np.floor((voxels - 1) * v / (spacing * BRICK)).astype(np.int64)
+    hi = np.floor((voxels + 1) * v / (spacing * BRICK)).astype(np.int64)
+    span = int((hi - lo).max()) + 1
+    offs = np.stack(np.meshgrid(*[np.arange(span)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    found = []
+    for i in range(0, len(lo), 65536):  # bounded temporaries on large scenes
+        l, h = lo[i:i + 65536], hi[i:i + 65536]
+        bricks = (l[:, None, :] + offs[None]).reshape(-1, 3)
+        bricks = bricks[np.all(bricks <= np.repeat(h, len(offs), 0), 1)]
+        found.append(np.unique(bricks, axis=0))
+    return np.unique(np.concatenate(found), axis=0)
+
+
+def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.5, batch: int = 65536,
+               with_color: bool = True, threads: int | None = None) -> FieldMesh:
+    """Marching-cubes mesh of the field's zero level set near the coarse surface (see the module note).
+
+    Args:
+        spacing: grid step in metres.
+        band: coarse voxels with ``|tsdf| < band`` (coarse truncation units) seed the evaluated region.
+        batch: points per network call.
+        threads: torch threads while meshing (None: unchanged).
+    """
+    with torch_threads(threads):
+        return _mixed_mesh(field, spacing, band, batch, with_color)
+
+
+def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int, with_color: bool) -> FieldMesh:
+    bricks = active_bricks(field, spacing, band)
+    size = CHUNK_BRICKS * BRICK + 1
+    all_v, all_f, n_v, evaluated = [], [], 0, 0
+    if len(bricks):
+        chunk_of = np.floor_divide(bricks, CHUNK_BRICKS)
+        for chunk in np.unique(chunk_of, axis=0):
+            lo_b = chunk * CHUNK_BRICKS
+            members = bricks[np.all((bricks >= lo_b) & (bricks <= lo_b + CHUNK_BRICKS), 1)]
+            mask = np.zeros((size,) * 3, bool)
+            for b in members - lo_b:
+                lo = b * BRICK
+                mask[lo[0]:lo[0] + BRICK + 1, lo[1]:lo[1] + BRICK + 1, lo[2]:lo[2] + BRICK + 1] = True
+            idx = np.argwhere(mask)
+            origin = lo_b * BRICK
+            tsdf_pts, counts, n_net = _eval_grid(field, (idx + origin) * spacing, batch)
+            evaluated += n_net
+            tsdf = np.ones((size,) * 3, np.float32)
+            tsdf[mask] = tsdf_pts  # argwhere and boolean indexing share C order
+            mask[mask] = counts
+            if tsdf_pts.min() > 0 or tsdf_pts.max() < 0:
+                continue
+            verts, faces, _, _ = marching_cubes(tsdf, level=0.0, allow_degenerate=False)
+            cube = np.clip(np.floor(verts[faces].mean(1)).astype(int), 0, size - 2)
+            m = mask
+            full = (m[:-1, :-1, :-1] & m[1:, :-1, :-1] & m[:-1, 1:, :-1] & m[:-1, :-1, 1:]
+                    & m[1:, 1:, :-1] & m[1:, :-1, 1:] & m[:-1, 1:, 1:] & m[1:, 1:, 1:])
+            faces = faces[full[cube[:, 0], cube[:, 1], cube[:, 2]]]
+            if not len(faces):
+                continue
+            used, faces = np.unique(faces, return_inverse=True)
+            all_v.append((verts[used] + origin) * spacing)
+            all_f.append(faces.reshape(-1, 3) + n_v)
+            n_v += len(used)
+    vertices = np.concatenate(all_v) if all_v else np.zeros((0, 3))
+    faces = np.concatenate(all_f).astype(np.int64) if all_f else np.zeros((0, 3), np.int64)
+    vertices, faces = _weld(vertices, faces, spacing)
+    colors = None
+    if with_color and len(vertices):
+        _, rgb = _eval(field, vertices, batch)
+        colors = np.clip(rgb, 0.0, 1.0).astype(np.float32)
+    return FieldMesh(vertices, faces, colors, evaluated)
+
+
+def _weld(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge duplicate vertices of neighbouring chunks; drop the faces that collapse."""
+    if not len(vertices):
+        return vertices, faces
+    keys = np.round(vertices / (spacing * 1e-3)).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    faces = inverse.reshape(-1)[faces]
+    good = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    return vertices[first], faces[good]
+
+
+def write_field_mesh(path, mesh: FieldMesh) -> None:
+    """Write a field mesh as PLY (taichi_remix.io.mesh.write_ply, atomic)."""
+    from ..io.mesh import write_ply
+
+    write_ply(path, mesh.vertices, mesh.faces, mesh.colors)
+
+
+def render_view(field: MixedField, pose: np.ndarray, intrinsics: Intrinsics, *, near: float = 0.1,
+                far: float = 6.0, search_samples: int = 256, surface_samples: int = 48,
+                range_d: float = 0.15, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """Depth [H, W] (metres, 0 where no surface) and colour [H, W, 3] in [0, 1] seen from ``pose``.
+
+    Pass 1 puts ``search_samples`` uniform samples in [near, far] on each pixel ray and takes the first
+    positive-to-negative TSDF crossing (linearly interpolated) as a depth guess; pass 2 composites
+    ``surface_samples`` stratified samples within ``range_d`` of it (bin centres, no jitter) with the
+    paper's weights. Pixel rays are processed ``chunk`` at a time.
+    """
+    dirs_cam = pixel_rays(intrinsics).reshape(-1, 3).astype(np.float32)
+    R = torch.as_tensor(np.asarray(pose)[:3, :3], dtype=torch.float32)
+    t = torch.as_tensor(np.asarray(pose)[:3, 3], dtype=torch.float32)
+    dirs = torch.from_numpy(dirs_cam) @ R.T
+    n = dirs.shape[0]
+    depth_out = torch.zeros(n)
+    rgb_out = torch.zeros(n, 3)
+    zs = near + (far - near) * (torch.arange(search_samples, dtype=torch.float32) + 0.5) / search_samples
+    with torch.no_grad():
+        for i in range(0, n, chunk):
+            d = dirs[i:i + chunk]
+            r = d.shape[0]
+            pts = (t + d[:, None, :] * zs[None, :, None]).reshape(-1, 3)
+            tsdf, _ = field(pts)
+            tsdf = tsdf.view(r, -1)
+            cross = (tsdf[:, :-1] > 0) & (tsdf[:, 1:] <= 0)
+            has = cross.any(1)
+            if not bool(has.any()):
+                continue
+            k = cross.to(torch.uint8).argmax(1)
+            a = tsdf.gather(1, k[:, None])[:, 0]
+            b = tsdf.gather(1, (k + 1)[:, None])[:, 0]
+            z0 = zs[k] + (zs[1] - zs[0]) * a / (a - b).clamp(min=1e-6)
+            guess = torch.where(has, z0, torch.zeros_like(z0))
+            z = sample_depths(guess, surface_samples, 0, range_d, near, far, perturb=False)
+            rows = has.nonzero()[:, 0]
+            z = z[rows]
+            dd = d[rows]
+            pts = (t + dd[:, None, :] * z[..., None]).reshape(-1, 3)
+            tsdf2, rgb2 = field(pts)
+            w = render_weights(tsdf2.view(len(rows), -1), z, field.trunc)
+            c, depth = composite(w, rgb2.view(len(rows), -1, 3), z)
+            depth_out[i + rows] = depth
+            rgb_out[i + rows] = c.clamp(0, 1)
+    h, w_ = intrinsics.height, intrinsics.width
+    return depth_out.view(h, w_).numpy(), rgb_out.view(h, w_, 3).numpy()

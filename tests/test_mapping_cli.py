@@ -1,0 +1,36 @@
+"""``taichi-remix fuse --residual on``: the mixed map, its mesh and checkpoint, at gt and tracked poses."""
+
+import pytest
+import torch
+import trimesh
+from click.testing import CliRunner
+from taichi_remix.cli.main import cli
+
+from taichi_remix.synth import generate
+
+# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
+pytestmark = pytest.mark.forked
+
+SMALL_MAPPING = ["--set", "mapping.warmup_iterations=6", "--set", "mapping.iterations=2", "--set",
+                 "mapping.rays_per_step=256", "--set", "mapping.current_frame_rays=64"]
+SMALL_SEARCH = ["--set", "tracking.pst_sizes=[1024, 512, 256]", "--set", "tracking.templates_per_size=1",
+                "--set", "moving_volume.voxel_size=0.02"]
+
+
+@pytest.mark.parametrize("poses", ["gt", pytest.param("tracked", marks=pytest.mark.slow)])
+def test_residual_run_writes_the_mixed_mesh_and_a_checkpoint(tmp_path, taichi_backend, poses):
+    seq = generate(tmp_path / "seq", frames=10, width=160, height=120)
+    run = tmp_path / "run"
+    result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--poses", poses, "--residual", "on",
+                                      "--out", str(run), *SMALL_MAPPING, *SMALL_SEARCH], catch_exceptions=False)
+    assert result.exit_code == 0, result.output + result.stderr
+    # warm-up on frame 0, then 2 steps at frame 5 (frames 0-9, map_every 5)
+    assert "mapping: 8 steps" in result.stdout
+    for name in ("mesh.ply", "mesh_coarse.ply", "traj.txt", "config.yaml", "timings.csv", "mapping.csv"):
+        assert (run / name).is_file(), name
+    assert len((run / "mapping.csv").read_text().splitlines()) == 9
+    mesh = trimesh.load(run / "mesh.ply", process=False)
+    assert len(mesh.faces) > 1000
+    state = torch.load(run / "checkpoint" / "residual.pt", weights_only=False)
+    assert state["steps"] == 8 and "network" in state and "optimizer" in state
+    assert not [p for p in (run / "checkpoint").iterdir() if p.name != "residual.pt"]  # no temporary left

@@ -1,0 +1,73 @@
+"""The keyframe ray database: pixel share, growth, world transform of sampled rays."""
+
+import numpy as np
+import pytest
+import torch
+
+from taichi_remix.geometry import Intrinsics, make_pose, so3_exp
+from taichi_remix.mapping.keyframes import KeyframeDatabase, concat, sample_frame
+
+# Forked like the Taichi tests: torch work in the pytest parent process was seen to hang later forked
+# children (thread pools do not survive fork).
+pytestmark = pytest.mark.forked
+
+INTR = Intrinsics(100.0, 100.0, 39.5, 29.5, 80, 60)
+
+
+def frame(seed):
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.5, 3.0, (60, 80)).astype(np.float32)
+    depth[:10] = 0  # missing depth is never kept
+    rgb = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    return depth, rgb
+
+
+def test_keeps_the_share_of_valid_pixels_and_grows():
+    db = KeyframeDatabase(0.05, seed=0)
+    for k in range(30):  # past the initial capacity: storage doubles
+        depth, rgb = frame(k)
+        assert db.add(depth, rgb, INTR, np.eye(4), frame_index=5 * k) == k
+    assert len(db) == 30 and db.size == 30 * round(0.05 * 50 * 80)
+    dirs, d, _ = db.rays_of(3)
+    assert dirs.shape == (200, 3) and bool((d > 0).all()) and bool((dirs[:, 2] == 1).all())
+    assert db.frame_index[3] == 15
+
+
+def test_sampled_rays_are_world_rays_that_hit_the_observed_points():
+    db = KeyframeDatabase(0.05, seed=1)
+    poses = [make_pose(so3_exp(np.array([0.1 * k, -0.2, 0.3])), np.array([k, 2.0, -1.0])) for k in range(3)]
+    frames = [frame(k) for k in range(3)]
+    for (depth, rgb), pose in zip(frames, poses):
+        db.add(depth, rgb, INTR, pose)
+    batch = db.sample(500, torch.Generator().manual_seed(0))
+    assert batch.origins.shape == (500, 3) and batch.directions.shape == (500, 3)
+    assert batch.depth.shape == (500,) and batch.rgb.shape == (500, 3) and batch.keyframe.shape == (500,)
+    assert set(batch.keyframe.tolist()) == {0, 1, 2}
+    assert float(batch.rgb.min()) >= 0 and float(batch.rgb.max()) <= 1
+    for k in range(3):
+        m = batch.keyframe == k
+        T = poses[k]
+        np.testing.assert_allclose(batch.origins[m].numpy(), np.broadcast_to(T[:3, 3], (int(m.sum()), 3)), atol=1e-5)
+        # back to the camera frame: direction (x, y, 1) of a pixel, the point at the stored depth
+        p_world = (batch.origins[m] + batch.directions[m] * batch.depth[m, None]).double().numpy()
+        p_cam = (p_world - T[:3, 3]) @ T[:3, :3]
+        np.testing.assert_allclose(p_cam[:, 2], batch.depth[m].numpy(), rtol=1e-5)
+        u = np.round(p_cam[:, 0] / p_cam[:, 2] * INTR.fx + INTR.cx).astype(int)
+        v = np.round(p_cam[:, 1] / p_cam[:, 2] * INTR.fy + INTR.cy).astype(int)
+        np.testing.assert_allclose(frames[k][0][v, u], batch.depth[m].numpy(), rtol=1e-6)
+        np.testing.assert_allclose(frames[k][1][v, u] / 255.0, batch.rgb[m].numpy(), atol=1e-6)
+    # bundle adjustment moves a keyframe: its rays follow
+    db.set_pose(1, np.eye(4))
+    moved = db.sample(500, torch.Generator().manual_seed(0))
+    m = moved.keyframe == 1
+    assert torch.allclose(moved.origins[m], torch.zeros(int(m.sum()), 3))
+
+
+def test_current_frame_rays_concatenate():
+    depth, rgb = frame(7)
+    db = KeyframeDatabase(0.05)
+    db.add(depth, rgb, INTR, np.eye(4))
+    cur = sample_frame(depth, rgb, INTR, np.eye(4), 64, np.random.default_rng(0))
+    both = concat(db.sample(128), cur)
+    assert both.origins.shape == (192, 3) and bool((both.keyframe[128:] == -1).all())
+    assert bool((both.depth > 0).all())

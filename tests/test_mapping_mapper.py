@@ -1,0 +1,69 @@
+"""Mapping on a synthetic sequence at ground-truth poses: the loss falls and the mixed mesh beats the
+coarse one against the ground truth; the mixed field renders the frames' depth."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from taichi_remix.config import load_config
+from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
+from taichi_remix.io.sequence import open_sequence
+from taichi_remix.synth import generate
+
+# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
+pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+
+STEPS = 60
+RAYS = 1024
+THREADS = 1  # torch at 1 thread: 2 threads on 2 busy cores measured 5-15x slower
+
+
+def metrics(mesh, truth):
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    return mesh_metrics(surface_samples(tm, 0.01), truth)
+
+
+def test_mapping_lowers_the_loss_and_the_mixed_mesh_beats_the_coarse_one(tmp_path):
+    from taichi_remix.mapping.field import MixedField
+    from taichi_remix.mapping.mapper import OnlineMapping
+    from taichi_remix.mapping.mesh import mixed_mesh, render_view
+    from taichi_remix.volume.coarse import CoarseGrid
+
+    seq = generate(tmp_path / "seq", frames=20, width=160, height=120)
+    cfg = load_config(config="synthetic", overrides=["mapping.warmup_iterations=0", "mapping.map_every=0",
+                                                     f"mapping.rays_per_step={RAYS}"])
+    coarse = CoarseGrid(cfg.coarse)
+    mapping = OnlineMapping(cfg, coarse)
+    frames = list(open_sequence(str(seq)))
+    for f in frames:
+        if f.index % cfg.mapping.keyframe_every == 0:
+            coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
+        mapping.on_frame(f, f.gt_pose)
+    assert len(mapping.keyframes) == 4 and mapping.mapper.steps == 0
+    mapper = mapping.mapper
+    mapper.threads = THREADS
+    totals = [mapper.step()["total"] for _ in range(STEPS)]
+    first, last = np.mean(totals[:5]), np.mean(totals[-5:])
+    print(f"loss {first:.4f} -> {last:.4f} over {STEPS} steps of {RAYS} rays, "
+          f"median {np.median(mapper.step_ms):.0f} ms/step")
+    assert last < 0.25 * first
+
+    truth = surface_samples(trimesh.load(seq / "gt_points.ply"), 0.01)
+    coarse_mesh = mixed_mesh(MixedField(coarse, None, cfg.residual.trunc), 0.02, threads=THREADS)
+    mixed = mixed_mesh(mapping.field, 0.02, threads=THREADS)
+    c, m = metrics(coarse_mesh, truth), metrics(mixed, truth)
+    print(f"coarse: accuracy {100 * c.accuracy:.2f} cm, completion {100 * c.completion:.2f} cm, "
+          f"ratio@5cm {c.completion_ratio_5cm:.3f}; mixed: accuracy {100 * m.accuracy:.2f} cm, "
+          f"completion {100 * m.completion:.2f} cm, ratio@5cm {m.completion_ratio_5cm:.3f}")
+    assert m.accuracy < c.accuracy and m.completion_ratio_5cm > c.completion_ratio_5cm
+    assert mixed.colors is not None and mixed.colors.std() > 0.05
+
+    f = frames[10]
+    intr = f.intrinsics.scaled(0.25)
+    depth, rgb = render_view(mapping.field, f.gt_pose, intr)
+    observed = f.depth[1::4, 1::4][: intr.height, : intr.width]
+    both = (depth > 0) & (observed > 0)
+    assert both.mean() > 0.8 * (observed > 0).mean()
+    err = np.abs(depth[both] - observed[both])
+    print(f"rendered depth: median error {100 * np.median(err):.2f} cm")
+    assert np.median(err) < 0.03 and rgb.shape == (intr.height, intr.width, 3)
