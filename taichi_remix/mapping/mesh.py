@@ -12,7 +12,6 @@ Vertex colours come from the field's colour branch. The same code meshes the coa
 uniform samples find the first surface crossing, then ``surface_samples`` around it are composited).
 """
 
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -21,24 +20,13 @@ from skimage.measure import marching_cubes
 from ..geometry import Intrinsics, pixel_rays
 from ..nn.render import composite, render_weights, sample_depths
 from ..volume.layout import BLOCK
+from ..volume.mesh import Mesh
 from .field import MixedField, torch_threads
 
 BRICK = 8
 """Grid cells per brick edge."""
 CHUNK_BRICKS = 8
 """Bricks per chunk edge."""
-
-
-@dataclass(frozen=True)
-class FieldMesh:
-    vertices: np.ndarray
-    """[V, 3] float64 metres."""
-    faces: np.ndarray
-    """[F, 3] int64."""
-    colors: np.ndarray | None
-    """[V, 3] float32 in [0, 1]."""
-    evaluated: int
-    """Grid points the network was evaluated at."""
 
 
 def _eval(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray]:
@@ -53,8 +41,8 @@ def _eval(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray
     return np.concatenate(tsdf), np.concatenate(rgb)
 
 
-def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """TSDF at grid points, the points that count, and how many the network saw.
+def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray]:
+    """TSDF at grid points and the points that count.
 
     With a coarse base, points the coarse grid has not observed do not count (as in
     `taichi_remix.volume.mesh`: no surface at the seam between observed and unobserved space), and the
@@ -63,7 +51,7 @@ def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.nd
     """
     if field.network_only or field.coarse is None:
         tsdf, _ = _eval(field, points, batch)
-        return tsdf, np.ones(len(points), bool), len(points)
+        return tsdf, np.ones(len(points), bool)
     base, valid = [], []
     with torch.no_grad():
         for i in range(0, len(points), 4 * batch):
@@ -75,7 +63,7 @@ def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.nd
     need = valid & (np.abs(tsdf) < 1.0)
     if field.network is not None and need.any():
         tsdf[need], _ = _eval(field, points[need], batch)
-    return tsdf, valid, int(need.sum()) if field.network is not None else 0
+    return tsdf, valid
 
 
 def active_bricks(field: MixedField, spacing: float, band: float) -> np.ndarray:
@@ -101,7 +89,7 @@ def active_bricks(field: MixedField, spacing: float, band: float) -> np.ndarray:
 
 
 def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.5, batch: int = 65536,
-               with_color: bool = True, threads: int | None = None) -> FieldMesh:
+               with_color: bool = True, threads: int | None = None) -> Mesh:
     """Marching-cubes mesh of the field's zero level set near the coarse surface (see the module note).
 
     Args:
@@ -114,10 +102,10 @@ def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.5, batc
         return _mixed_mesh(field, spacing, band, batch, with_color)
 
 
-def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int, with_color: bool) -> FieldMesh:
+def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int, with_color: bool) -> Mesh:
     bricks = active_bricks(field, spacing, band)
     size = CHUNK_BRICKS * BRICK + 1
-    all_v, all_f, n_v, evaluated = [], [], 0, 0
+    all_v, all_f, n_v = [], [], 0
     if len(bricks):
         chunk_of = np.floor_divide(bricks, CHUNK_BRICKS)
         for chunk in np.unique(chunk_of, axis=0):
@@ -129,8 +117,7 @@ def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int, with
                 mask[lo[0]:lo[0] + BRICK + 1, lo[1]:lo[1] + BRICK + 1, lo[2]:lo[2] + BRICK + 1] = True
             idx = np.argwhere(mask)
             origin = lo_b * BRICK
-            tsdf_pts, counts, n_net = _eval_grid(field, (idx + origin) * spacing, batch)
-            evaluated += n_net
+            tsdf_pts, counts = _eval_grid(field, (idx + origin) * spacing, batch)
             tsdf = np.ones((size,) * 3, np.float32)
             tsdf[mask] = tsdf_pts  # argwhere and boolean indexing share C order
             mask[mask] = counts
@@ -155,7 +142,7 @@ def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int, with
     if with_color and len(vertices):
         _, rgb = _eval(field, vertices, batch)
         colors = np.clip(rgb, 0.0, 1.0).astype(np.float32)
-    return FieldMesh(vertices, faces, colors, evaluated)
+    return Mesh(vertices, faces, colors)
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -167,13 +154,6 @@ def _weld(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> tuple[np.n
     faces = inverse.reshape(-1)[faces]
     good = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     return vertices[first], faces[good]
-
-
-def write_field_mesh(path, mesh: FieldMesh) -> None:
-    """Write a field mesh as PLY (taichi_remix.io.mesh.write_ply, atomic)."""
-    from ..io.mesh import write_ply
-
-    write_ply(path, mesh.vertices, mesh.faces, mesh.colors)
 
 
 def render_view(field: MixedField, pose: np.ndarray, intrinsics: Intrinsics, *, near: float = 0.1,
