@@ -20,7 +20,7 @@ from skimage.measure import marching_cubes
 from ..geometry import Intrinsics, pixel_rays
 from ..nn.render import composite, render_weights, sample_depths
 from ..volume.layout import BLOCK
-from ..volume.mesh import Mesh
+from ..volume.mesh import Mesh, weld
 from .field import MixedField, torch_threads
 
 BRICK = 8
@@ -137,23 +137,12 @@ def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int, with
             n_v += len(used)
     vertices = np.concatenate(all_v) if all_v else np.zeros((0, 3))
     faces = np.concatenate(all_f).astype(np.int64) if all_f else np.zeros((0, 3), np.int64)
-    vertices, faces = _weld(vertices, faces, spacing)
+    vertices, faces = weld(vertices, faces, spacing)
     colors = None
     if with_color and len(vertices):
         _, rgb = _eval(field, vertices, batch)
         colors = np.clip(rgb, 0.0, 1.0).astype(np.float32)
     return Mesh(vertices, faces, colors)
-
-
-def _weld(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Merge duplicate vertices of neighbouring chunks; drop the faces that collapse."""
-    if not len(vertices):
-        return vertices, faces
-    keys = np.round(vertices / (spacing * 1e-3)).astype(np.int64)
-    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    faces = inverse.reshape(-1)[faces]
-    good = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
-    return vertices[first], faces[good]
 
 
 def render_view(field: MixedField, pose: np.ndarray, intrinsics: Intrinsics, *, near: float = 0.1,

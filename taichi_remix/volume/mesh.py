@@ -79,7 +79,7 @@ def extract_mesh(vol: SparseVolume, with_color: bool = True) -> Mesh:
             n_v += len(verts)
     vertices = np.concatenate(all_v) if all_v else np.zeros((0, 3))
     faces = np.concatenate(all_f).astype(np.int64) if all_f else np.zeros((0, 3), np.int64)
-    vertices, faces = _weld(vertices, faces, vol.voxel_size)
+    vertices, faces = weld(vertices, faces, vol.voxel_size)
     colors = None
     if with_color and vol.with_color and len(vertices):
         _, rgb, _ = query(vol, torch.from_numpy(vertices.astype(np.float32)))
@@ -87,11 +87,12 @@ def extract_mesh(vol: SparseVolume, with_color: bool = True) -> Mesh:
     return Mesh(vertices, faces, colors)
 
 
-def _weld(vertices: np.ndarray, faces: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Merge the duplicate vertices that neighbouring chunks create on their shared border."""
+def weld(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the duplicate vertices that neighbouring chunks (grid step ``spacing``) create on their
+    shared border; drop the faces that collapse."""
     if not len(vertices):
         return vertices, faces
-    keys = np.round(vertices / (voxel * 1e-3)).astype(np.int64)
+    keys = np.round(vertices / (spacing * 1e-3)).astype(np.int64)
     _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     faces = inverse.reshape(-1)[faces]
     good = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
