@@ -16,19 +16,24 @@ ATE_EVERY = 10  # frames between running-ATE updates on the progress line
               help="Track every frame against the moving volume, or fuse at the ground-truth poses.")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Run folder (default: a new timestamped folder under ./runs).")
-@click.option("--residual", type=click.Choice(["on", "off"]), default="off", show_default=True,
-              help="on: learn the mixed field (coarse grid + residual network, when residual.enabled) and "
-                   "mesh it into mesh.ply; off: mesh.ply from the fine TSDF volume (the explicit result).")
+@click.option("--residual", type=click.Choice(["on", "off"]), default=None,
+              help="on: learn the mixed field (coarse grid + residual network) and mesh it into mesh.ply; "
+                   "off: mesh.ply from the fine TSDF volume, no BA (the explicit result). "
+                   "Default: residual.enabled of the config (on).")
+@click.option("--ba", type=click.Choice(["none", "tba", "rba"]), default=None,
+              help="Bundle adjustment beside mapping: residual pose MLP (rba), free per-keyframe poses "
+                   "(tba) or none. Default: ba.mode of the config (rba).")
 @sequence_options
 @config_options
 @click.pass_context
-def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: str, preset: str | None,
-         config_file: str | None, overrides: tuple[str, ...], **seq_options) -> None:
-    """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame), mesh.ply
-    (fine TSDF at the moving volume's voxel size, or with --residual on the mixed field),
-    mesh_coarse.ply (the coarse grid), config.yaml, tracking.csv (per-frame fitness, valid points,
-    flags, final search size), timings.csv and, with --residual on, checkpoint/residual.pt (network
-    and optimiser state) and mapping.csv (milliseconds and loss of every mapping step).
+def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: str | None, ba: str | None,
+         preset: str | None, config_file: str | None, overrides: tuple[str, ...], **seq_options) -> None:
+    """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame, after
+    bundle adjustment), traj_frontend.txt (the poses as tracked), mesh.ply (the mixed field; with
+    --residual off the fine TSDF volume), mesh_coarse.ply (the coarse grid), config.yaml, tracking.csv
+    (per-frame fitness, valid points, flags, final search size), timings.csv and, with the residual,
+    mapping.csv (milliseconds and losses of every mapping and BA step) and checkpoint/residual.pt
+    (network, optimiser and pose-model state).
 
     \b
     Example:
@@ -44,82 +49,61 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: 
     from taichi_remix.io.atomic import write_text_atomic
     from taichi_remix.io.mesh import write_ply
     from taichi_remix.io.trajectory import write_tum
-    from taichi_remix.pipeline import ExplicitPipeline
     from taichi_remix.run_folder import make_run_dir
+    from taichi_remix.slam import Reconstruction
     from taichi_remix.volume.mesh import extract_mesh
 
     sequence = open_from_options(str(seq), **seq_options)
     if poses == "gt" and not sequence.has_ground_truth:
         raise UserError("--poses gt needs ground-truth poses, and this sequence has none", path=seq)
     config_name = config_file or dataset_config_for(sequence.layout, sequence.path)
-    cfg = load_config(preset, config_name, overrides)
+    flags = ([f"residual.enabled={residual == 'on'}"] if residual else []) + ([f"ba.mode={ba}"] if ba else [])
+    cfg = load_config(preset, config_name, [*overrides, *flags])
     backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
     run = make_run_dir(out)
     write_config(cfg, run / "config.yaml", header=f"taichi-remix fuse {seq} --poses {poses}\n"
                  f"preset {preset or 'default'}, config {config_name or 'none'}, overrides {list(overrides)}")
     gt = [(r.timestamp, r.gt_pose) for r in sequence.records if r.gt_pose is not None]
     gt_t, gt_T = (np.array([t for t, _ in gt]), np.array([T for _, T in gt])) if gt else (None, None)
-    mapping_on = residual == "on" and cfg.residual.enabled
-    if residual == "on" and not cfg.residual.enabled:
-        warn("--residual on, but residual.enabled is false in the config: no mixed field is learned")
-    mapping = None
-    status = {}
-
-    def show(bar):
-        bar.set_postfix_str(", ".join(status.values()), refresh=False)
-
-    def map_frame(frame, pose, bar):
-        nonlocal mapping
-        if not mapping_on:
-            return
-        if mapping is None:
-            from taichi_remix.mapping.mapper import OnlineMapping
-
-            mapping = OnlineMapping(cfg, (pipeline.fusion if pipeline else fusion_box[0]).coarse)
-        losses = mapping.on_frame(frame, pose)
-        every = cfg.system.checkpoint_every * cfg.mapping.keyframe_every  # checkpoint_every counts keyframes
-        if mapping.mapper is not None and every > 0 and frame.index > 0 and frame.index % every == 0:
-            mapping.mapper.save(run / "checkpoint" / "residual.pt")
-        if losses is not None:
-            status["map"] = f"map loss {losses['total']:.4f} ({mapping.ms_per_step:.0f} ms/step)"
-            show(bar)
-
-    fusion_box = []
-    pipeline = None
+    recon = Reconstruction(cfg, ground_truth=poses == "gt")
+    mapping = recon.backend
+    status: dict[str, str] = {}
+    checkpoint = run / "checkpoint" / "residual.pt"
+    if mapping is not None:
+        mapping.checkpoint_path = checkpoint
 
     with tqdm(total=len(sequence), unit="frame", desc="fuse", file=sys.stderr, leave=False) as bar:
-        if poses == "gt":
-            fusion = _fuse_ground_truth(cfg, sequence, bar, fusion_box, map_frame)
-            stamps = np.array([t.timestamp for t in fusion.timings])
-            trajectory = np.array([r.gt_pose for r in sequence.records if r.gt_pose is not None])
-        else:
-            pipeline = ExplicitPipeline.from_config(cfg)
+        def progress(report):
+            bar.update(1)
+            n = len(recon.frontend.frames)
+            if report.losses:
+                status["map"] = (f"map loss {report.losses['total']:.4f} "
+                                 f"({mapping.ms_per_step('map'):.0f} ms/step)")
+            if gt and poses == "tracked" and n % ATE_EVERY == 0 and n >= 3:
+                try:
+                    err = ate(recon.timestamps, recon.frontend_poses, gt_t, gt_T).rmse
+                    status["ate"] = f"ATE {100 * err:.2f} cm, flagged {len(recon.frontend.flagged())}"
+                except ValueError:
+                    pass
+            bar.set_postfix_str(", ".join(status.values()), refresh=False)
 
-            def progress(tracked, frame):
-                bar.update(1)
-                if tracked.ok:
-                    map_frame(frame, tracked.pose, bar)
-                if gt and len(pipeline.frames) % ATE_EVERY == 0 and len(pipeline.frames) >= 3:
-                    try:
-                        err = ate(pipeline.timestamps, pipeline.poses, gt_t, gt_T).rmse
-                        status["ate"] = f"ATE {100 * err:.2f} cm, flagged {len(pipeline.flagged())}"
-                        show(bar)
-                    except ValueError:
-                        pass
-
-            pipeline.run(sequence, progress)
-            fusion, stamps, trajectory = pipeline.fusion, pipeline.timestamps, pipeline.poses
+        recon.run(sequence, progress)
         elapsed = bar.format_dict["elapsed"]
 
-    write_tum(run / "traj.txt", stamps, trajectory)
+    stamps = recon.timestamps
+    write_tum(run / "traj.txt", stamps, recon.poses)
+    write_tum(run / "traj_frontend.txt", stamps, recon.frontend_poses)
+    fusion = recon.frontend.fusion
     if mapping is not None and mapping.field is not None:
         from taichi_remix.mapping.mesh import mixed_mesh
 
         fine = mixed_mesh(mapping.field)
-        mapping.mapper.save(run / "checkpoint" / "residual.pt")
+        mapping.save(checkpoint)
         write_text_atomic(run / "mapping.csv", mapping.csv())
-        click.echo(f"mapping: {mapping.mapper.steps} steps, median {mapping.ms_per_step:.0f} ms/step, "
-                   f"last loss {mapping.mapper.last.get('total', float('nan')):.5f}")
+        click.echo(f"mapping: {mapping.steps('map')} steps, median {mapping.ms_per_step('map'):.0f} ms/step; "
+                   f"BA ({cfg.ba.mode}): {mapping.steps('ba')} steps, median "
+                   f"{mapping.ms_per_step('ba'):.0f} ms/step, {mapping.refused} keyframe re-fusions"
+                   + (f"; worker overlap {100 * recon.overlap:.0f} %" if recon.threaded else ""))
     else:
         fine = extract_mesh(fusion.fine)
     write_ply(run / "mesh.ply", fine.vertices, fine.faces, fine.colors)
@@ -128,33 +112,22 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: 
     write_text_atomic(run / "timings.csv", fusion.timings_csv())
     n = len(stamps)
     fps = n / elapsed if elapsed > 0 else float("inf")
-    click.echo(f"{'tracked and fused' if pipeline else 'fused'} {n} frames at {fps:.1f} frames/s on "
-               f"{backend.arch}")
-    if pipeline is not None:
-        write_text_atomic(run / "tracking.csv", pipeline.tracking_csv())
-        flagged = pipeline.flagged()
+    tracking = poses == "tracked"
+    click.echo(f"{'tracked and fused' if tracking else 'fused'} {n} frames at {fps:.1f} frames/s on {backend.arch}")
+    flagged = recon.frontend.flagged()
+    if tracking:
+        write_text_atomic(run / "tracking.csv", recon.frontend.tracking_csv())
         if flagged:
             warn(f"{len(flagged)} frame(s) could not be tracked and were not fused (first: frame {flagged[0]}); "
                  f"see {run / 'tracking.csv'}")
-        if gt:
-            result = ate(stamps, trajectory, gt_t, gt_T)
-            click.echo(f"ATE RMSE {100 * result.rmse:.2f} cm over {result.matched} frames")
-    click.echo(f"wrote {run}: traj.txt, mesh.ply ({len(fine.faces)} faces), mesh_coarse.ply "
+    elif flagged:
+        warn(f"{len(flagged)} frame(s) without a ground-truth pose were not fused (first: frame {flagged[0]})")
+    if gt and tracking:
+        result = ate(stamps, recon.poses, gt_t, gt_T)
+        front = ate(stamps, recon.frontend_poses, gt_t, gt_T)
+        click.echo(f"ATE RMSE {100 * result.rmse:.2f} cm over {result.matched} frames"
+                   + (f" (frontend {100 * front.rmse:.2f} cm)" if mapping is not None else ""))
+    click.echo(f"wrote {run}: traj.txt, traj_frontend.txt, mesh.ply ({len(fine.faces)} faces), mesh_coarse.ply "
                f"({len(coarse.faces)} faces), config.yaml, timings.csv"
-               + (", tracking.csv" if pipeline is not None else "")
+               + (", tracking.csv" if tracking else "")
                + (", mapping.csv, checkpoint/residual.pt" if mapping is not None and mapping.mapper else ""))
-
-
-def _fuse_ground_truth(cfg, sequence, bar, fusion_box, map_frame):
-    from taichi_remix.fusion import KnownPoseFusion
-
-    fusion = KnownPoseFusion.from_config(cfg)
-    fusion_box.append(fusion)
-
-    def progress(frame):
-        bar.update(1)
-        if frame.gt_pose is not None:
-            map_frame(frame, frame.gt_pose, bar)
-
-    fusion.fuse_ground_truth(sequence, progress=progress)
-    return fusion

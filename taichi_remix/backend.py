@@ -9,12 +9,21 @@ and thread count come from the arguments, else the environment (``TAICHI_REMIX_A
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import UserError, notice
 
 ARCHES = ("auto", "cpu", "cuda")
+
+TAICHI_LOCK = threading.RLock()
+"""Held around Taichi work when two threads share the runtime (tracking and the mapping worker).
+
+Taichi 1.7.4 is not thread-safe, and its kernel launches hold the GIL for the kernel's duration (a
+30 M-iteration kernel starves a Python thread beside it: 1.5 % of its rate), so the worker gains
+nothing from running Taichi beside the tracker; it overlaps with tracking in torch's GIL-free ops.
+"""
 
 
 @dataclass(frozen=True)

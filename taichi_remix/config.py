@@ -189,6 +189,10 @@ class BAConfig:
     """Scale of the MLP's 6-D output (0.01 rooms, 1.0 buildings)."""
     amplification: float = 1.0
     """Gradient amplification k: the coarse TSDF is clamped to [-k, k] during BA (1 = off, 2 buildings)."""
+    index_horizon: int = 32
+    """Keyframe count the MLP's index input is first normalised by (doubles when exceeded; see ba.py)."""
+    refuse: bool = True
+    """Re-fuse keyframes that BA moved into the coarse grid at their corrected poses."""
 
 
 @dataclass
@@ -199,6 +203,8 @@ class SystemConfig:
     """Seed of every random generator (templates, ray sampling, network initialisation)."""
     deterministic: bool = False
     """Run mapping in the tracking thread with fixed seeds (reproducible, slower)."""
+    mapping_threads: int = 0
+    """Torch threads of mapping and BA (0: 1 beside tracking, the backend's count when deterministic)."""
     max_lead_frames: int = 30
     """The tracker never runs more than this many frames ahead of the mapper."""
     checkpoint_every: int = 50

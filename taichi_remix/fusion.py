@@ -1,4 +1,4 @@
-"""Fusing a sequence at known poses into a fine TSDF volume and the coarse grid (``fuse --poses gt``).
+"""Fusing frames at known poses into a fine TSDF volume and the coarse grid.
 
 The fine mesh comes from a static :class:`~taichi_remix.volume.sparse.SparseVolume` at the moving
 volume's resolution covering the whole sequence (the explicit result a TSDF-fusion user expects); the
@@ -7,13 +7,11 @@ reduced resolution so that bundle adjustment can later re-fuse them.
 """
 
 import time
-from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .config import Config
-from .errors import warn
 from .io.frame import Frame
 from .volume.coarse import CoarseGrid
 from .volume.sparse import SparseVolume
@@ -40,7 +38,6 @@ class KnownPoseFusion:
     coarse: CoarseGrid
     keyframe_every: int
     timings: list[FrameTiming] = field(default_factory=list)
-    skipped: list[int] = field(default_factory=list)
 
     @classmethod
     def from_config(cls, cfg: Config) -> "KnownPoseFusion":
@@ -49,28 +46,17 @@ class KnownPoseFusion:
                             extent=(FINE_EXTENT,) * 3, with_color=True)
         return cls(fine, CoarseGrid(cfg.coarse), cfg.mapping.keyframe_every)
 
-    def add(self, frame: Frame, pose: np.ndarray) -> None:
-        """Fuse ``frame`` at camera-to-world ``pose`` (into the coarse grid too when it is a keyframe)."""
+    def add(self, frame: Frame, pose: np.ndarray, coarse_pose: np.ndarray | None = None) -> None:
+        """Fuse ``frame`` at camera-to-world ``pose`` (into the coarse grid too when it is a keyframe, at
+        ``coarse_pose`` when given: the pose carried by bundle adjustment's latest correction)."""
         t0 = time.perf_counter()
         self.fine.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
         t1 = time.perf_counter()
         if frame.index % self.keyframe_every == 0:
-            self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics, pose)
+            self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics,
+                                  pose if coarse_pose is None else coarse_pose)
         t2 = time.perf_counter()
         self.timings.append(FrameTiming(frame.index, frame.timestamp, 1e3 * (t1 - t0), 1e3 * (t2 - t1)))
-
-    def fuse_ground_truth(self, frames: Iterable[Frame], progress: Callable[[Frame], None] | None = None) -> None:
-        """Fuse every frame at its ground-truth pose; frames without one are skipped and counted."""
-        for frame in frames:
-            if frame.gt_pose is None:
-                self.skipped.append(frame.index)
-            else:
-                self.add(frame, frame.gt_pose)
-            if progress is not None:
-                progress(frame)
-        if self.skipped:
-            warn(f"{len(self.skipped)} frame(s) without a ground-truth pose were not fused "
-                 f"(first: frame {self.skipped[0]})")
 
     def timings_csv(self) -> str:
         """Per-frame timings as CSV text."""

@@ -1,8 +1,11 @@
-"""The explicit pipeline: track each frame against the moving volume, then fuse it (``fuse`` default).
+"""The explicit pipeline (the frontend of a run): track each frame against the moving volume, then fuse it.
 
 The first frame's pose is its ground truth when there is one (so trajectories share a frame), else the
 identity. A frame the tracker flags (too few valid points, fitness above the threshold) is reported and
 not fused; it gets the last good pose and tracking continues from there.
+
+With ``ground_truth=True`` (``fuse --poses gt``) nothing is tracked: every frame is fused at its
+ground-truth pose, and a frame without one is reported (``ok`` false) and not fused.
 """
 
 import time
@@ -46,10 +49,15 @@ class ExplicitPipeline:
     frames: list[TrackedFrame] = field(default_factory=list)
     good_poses: deque = field(default_factory=lambda: deque(maxlen=2))
     """The last two well-tracked poses (the start of the next search)."""
+    ground_truth: bool = False
+    """Fuse at the ground-truth poses instead of tracking."""
+    coarse_correction: np.ndarray = field(default_factory=lambda: np.eye(4))
+    """Left-multiplied onto a keyframe's pose when it is fused into the coarse grid (BA's latest
+    correction, set by the backend; the fine and moving volumes keep the frontend pose)."""
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "ExplicitPipeline":
-        return cls(cfg, KnownPoseFusion.from_config(cfg), Tracker(cfg.tracking))
+    def from_config(cls, cfg: Config, ground_truth: bool = False) -> "ExplicitPipeline":
+        return cls(cfg, KnownPoseFusion.from_config(cfg), Tracker(cfg.tracking), ground_truth=ground_truth)
 
     def _initial_pose(self) -> np.ndarray:
         last = self.good_poses[-1]
@@ -60,6 +68,8 @@ class ExplicitPipeline:
     def process(self, frame: Frame) -> TrackedFrame:
         """Track ``frame`` (the first one is placed at its ground truth or the identity) and fuse it."""
         t0 = time.perf_counter()
+        if self.ground_truth:
+            return self._fuse_at_ground_truth(frame)
         if not self.frames:
             pose = frame.gt_pose if frame.gt_pose is not None else np.eye(4)
             self.moving = MovingVolume(self.cfg.moving_volume, pose[:3, 3])
@@ -74,7 +84,19 @@ class ExplicitPipeline:
             self.good_poses.append(pose)
             self.moving.follow(pose[:3, 3])
             self.moving.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
-            self.fusion.add(frame, pose)
+            self.fusion.add(frame, pose, self.coarse_correction @ pose)
+        self.frames.append(tracked)
+        return tracked
+
+    def _fuse_at_ground_truth(self, frame: Frame) -> TrackedFrame:
+        pose = frame.gt_pose
+        ok = pose is not None
+        if ok:
+            self.fusion.add(frame, pose, self.coarse_correction @ pose)
+        else:
+            pose = self.frames[-1].pose if self.frames else np.eye(4)
+        tracked = TrackedFrame(frame.index, frame.timestamp, pose, float("nan"), int((frame.depth > 0).sum()),
+                               ok, 0.0)
         self.frames.append(tracked)
         return tracked
 

@@ -20,7 +20,7 @@ def fused(tmp_path_factory, taichi_backend):
     seq = generate(tmp_path_factory.mktemp("seq") / "room", frames=20, width=160, height=120)
     run = tmp_path_factory.mktemp("run") / "out"
     result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--poses", "gt", "--out", str(run),
-                                      "--set", f"moving_volume.voxel_size={VOXEL}"], catch_exceptions=False)
+                                      "--residual", "off", "--set", f"moving_volume.voxel_size={VOXEL}"], catch_exceptions=False)
     assert result.exit_code == 0, result.output + result.stderr
     return seq, run, result
 
@@ -42,7 +42,8 @@ def test_run_folder_holds_meshes_config_and_timings(fused):
         assert (run / name).is_file(), name
     cfg = load_config(config=run / "config.yaml")
     assert cfg.moving_volume.voxel_size == VOXEL
-    assert cfg == load_config(config="synthetic", overrides=[f"moving_volume.voxel_size={VOXEL}"])
+    assert cfg == load_config(config="synthetic", overrides=[f"moving_volume.voxel_size={VOXEL}",
+                                                             "residual.enabled=false"])
     assert len((run / "timings.csv").read_text().splitlines()) == 21
     assert "fused 20 frames" in result.stdout
     mesh = trimesh.load(run / "mesh.ply", process=False)

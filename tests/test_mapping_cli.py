@@ -24,13 +24,16 @@ def test_residual_run_writes_the_mixed_mesh_and_a_checkpoint(tmp_path, taichi_ba
     result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--poses", poses, "--residual", "on",
                                       "--out", str(run), *SMALL_MAPPING, *SMALL_SEARCH], catch_exceptions=False)
     assert result.exit_code == 0, result.output + result.stderr
-    # warm-up on frame 0, then 2 steps at frame 5 (frames 0-9, map_every 5)
-    assert "mapping: 8 steps" in result.stdout
-    for name in ("mesh.ply", "mesh_coarse.ply", "traj.txt", "config.yaml", "timings.csv", "mapping.csv"):
+    # warm-up on frame 0, then 2 mapping and 5 BA steps at frame 5 (frames 0-9, map_every 5)
+    assert "mapping: 8 steps" in result.stdout and "BA (rba): 5 steps" in result.stdout
+    for name in ("mesh.ply", "mesh_coarse.ply", "traj.txt", "traj_frontend.txt", "config.yaml", "timings.csv",
+                 "mapping.csv"):
         assert (run / name).is_file(), name
-    assert len((run / "mapping.csv").read_text().splitlines()) == 9
+    kinds = [row.split(",")[1] for row in (run / "mapping.csv").read_text().splitlines()[1:]]
+    assert kinds == ["map"] * 8 + ["ba"] * 5
     mesh = trimesh.load(run / "mesh.ply", process=False)
     assert len(mesh.faces) > 1000
     state = torch.load(run / "checkpoint" / "residual.pt", weights_only=False)
-    assert state["steps"] == 8 and "network" in state and "optimizer" in state
+    assert state["mapper"]["steps"] == 8 and {"network", "optimizer"} <= set(state["mapper"])
+    assert state["ba"]["steps"] == 5 and state["ba"]["mode"] == "rba"
     assert not [p for p in (run / "checkpoint").iterdir() if p.name != "residual.pt"]  # no temporary left

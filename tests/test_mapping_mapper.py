@@ -25,7 +25,7 @@ def metrics(mesh, truth):
 
 def test_mapping_lowers_the_loss_and_the_mixed_mesh_beats_the_coarse_one(tmp_path):
     from taichi_remix.mapping.field import MixedField
-    from taichi_remix.mapping.mapper import OnlineMapping
+    from taichi_remix.mapping.online import OnlineMap
     from taichi_remix.mapping.mesh import mixed_mesh, render_view
     from taichi_remix.volume.coarse import CoarseGrid
 
@@ -33,12 +33,12 @@ def test_mapping_lowers_the_loss_and_the_mixed_mesh_beats_the_coarse_one(tmp_pat
     cfg = load_config(config="synthetic", overrides=["mapping.warmup_iterations=0", "mapping.map_every=0",
                                                      f"mapping.rays_per_step={RAYS}"])
     coarse = CoarseGrid(cfg.coarse)
-    mapping = OnlineMapping(cfg, coarse)
+    mapping = OnlineMap(cfg, coarse)
     frames = list(open_sequence(str(seq)))
     for f in frames:
         if f.index % cfg.mapping.keyframe_every == 0:
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
-        mapping.on_frame(f, f.gt_pose)
+        mapping.on_frame(f, f.gt_pose, f.gt_pose)
     assert len(mapping.keyframes) == 4 and mapping.mapper.steps == 0
     mapper = mapping.mapper
     mapper.threads = THREADS

@@ -19,7 +19,8 @@ SMALL_SEARCH = ["--set", "tracking.pst_sizes=[1024, 512, 256]", "--set", "tracki
 def test_tracked_run_writes_the_trajectory_and_stays_on_ground_truth(tmp_path, taichi_backend):
     seq = generate(tmp_path / "seq", frames=25, width=160, height=120)
     run = tmp_path / "run"
-    result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--out", str(run), *SMALL_SEARCH],
+    result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--out", str(run), "--residual", "off",
+                                      *SMALL_SEARCH],
                                 catch_exceptions=False)
     assert result.exit_code == 0, result.output + result.stderr
     stamps, poses = read_tum(run / "traj.txt")

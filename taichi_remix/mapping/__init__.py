@@ -2,6 +2,8 @@
 
 - `keyframes`: :class:`KeyframeDatabase` (5 % of each keyframe's pixels as rays, poses kept apart).
 - `field`: :class:`MixedField` (coarse trilinear TSDF/RGB + residual network, differentiable in points).
-- `mapper`: :class:`Mapper` (one Adam step over rays) and :class:`OnlineMapping` (the run's schedule).
+- `mapper`: :class:`Mapper` (one Adam step of the map over rays).
+- `ba`: :class:`BundleAdjuster` (one Adam step of the keyframe poses: residual pose MLP or free poses).
+- `online`: :class:`OnlineMap` (the run's schedule: keyframes, mapping, BA, corrections, re-fusion).
 - `mesh`: :func:`mixed_mesh` (marching cubes near the coarse surface) and :func:`render_view`.
 """

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..backend import TAICHI_LOCK
 from ..config import Config
 from ..nn.decoder import ResidualField
 from ..volume.coarse import CoarseGrid
@@ -82,29 +83,37 @@ class MixedField(torch.nn.Module):
     def has_network(self) -> bool:
         return self.network is not None
 
-    def coarse_base(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(tsdf [N] rescaled and clamped, rgb [N, 3], valid [N]), differentiable in the points."""
+    def coarse_base(self, points: Tensor, clamp: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
+        """(tsdf [N] rescaled and clamped to [-clamp, clamp], rgb [N, 3], valid [N]), differentiable in
+        the points. The Taichi query runs under :data:`~taichi_remix.backend.TAICHI_LOCK`."""
         vol = self.coarse.volume
-        raw, rgb, valid = query(vol, points)
-        return (raw * (vol.trunc / self.trunc)).clamp(-1.0, 1.0), rgb, valid
+        with TAICHI_LOCK:
+            raw, rgb, valid = query(vol, points)
+        return (raw * (vol.trunc / self.trunc)).clamp(-clamp, clamp), rgb, valid
 
-    def evaluate(self, points: Tensor) -> FieldValues:
-        """The field and its coarse base at world ``points`` [N, 3] (float32)."""
+    def evaluate(self, points: Tensor, amplification: float = 1.0) -> FieldValues:
+        """The field and its coarse base at world ``points`` [N, 3] (float32).
+
+        ``amplification`` k > 1 is BA's gradient amplification: the coarse TSDF the residual is added to
+        is clamped to [-k, k] instead of [-1, 1] (its gradient reaches k truncations from the surface),
+        while the decoder's input stays clamped to [-1, 1].
+        """
         points = points.contiguous()
         n = points.shape[0]
         if self.network_only:
             ones = points.new_ones(n)
             out = self.network(points)
             return FieldValues(out.tsdf, out.rgb, ones, torch.zeros(n, dtype=torch.bool))
-        c_tsdf, c_rgb, valid = self.coarse_base(points)
+        wide, c_rgb, valid = self.coarse_base(points, clamp=max(1.0, amplification))
+        c_tsdf = wide.clamp(-1.0, 1.0) if amplification > 1 else wide
         if self.network is None:
-            return FieldValues(c_tsdf, c_rgb, c_tsdf, valid)
-        out = self.network(points, c_tsdf, c_rgb)
+            return FieldValues(wide, c_rgb, c_tsdf, valid)
+        out = self.network(points, c_tsdf, c_rgb, coarse_tsdf_added=wide if amplification > 1 else None)
         return FieldValues(out.tsdf, out.rgb, c_tsdf, valid)
 
-    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        """(tsdf [N] in truncation units, rgb [N, 3]) at world ``points`` [N, 3]."""
-        v = self.evaluate(points)
+    def forward(self, points: Tensor, amplification: float = 1.0) -> tuple[Tensor, Tensor]:
+        """(tsdf [N] in truncation units, rgb [N, 3]) at world ``points`` [N, 3] (see :meth:`evaluate`)."""
+        v = self.evaluate(points, amplification)
         return v.tsdf, v.rgb
 
 

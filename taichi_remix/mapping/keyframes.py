@@ -131,14 +131,22 @@ class KeyframeDatabase:
         m = self._kf[: self.size] == kf
         return self._dirs[: self.size][m], self._depth[: self.size][m], self._rgb[: self.size][m]
 
-    def sample(self, n: int, generator: torch.Generator | None = None) -> RayBatch:
-        """``n`` rays drawn uniformly (with replacement) over every stored ray, in world space."""
+    def sample_camera(self, n: int, generator: torch.Generator | None = None
+                      ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``n`` rays drawn uniformly (with replacement) over every stored ray, in their camera frames.
+
+        Returns camera-frame directions [n, 3], depths [n], colours [n, 3] and keyframe ids [n].
+        """
         if self.size == 0:
             raise ValueError("the keyframe database is empty")
         idx = torch.randint(self.size, (n,), generator=generator)
-        kf = self._kf[idx]
-        origins, dirs = to_world(self.poses()[kf], self._dirs[idx])
-        return RayBatch(origins.contiguous(), dirs.contiguous(), self._depth[idx], self._rgb[idx], kf)
+        return self._dirs[idx], self._depth[idx], self._rgb[idx], self._kf[idx]
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> RayBatch:
+        """``n`` rays as :meth:`sample_camera` draws them, in world space at the current poses."""
+        dirs, depth, rgb, kf = self.sample_camera(n, generator)
+        origins, world = to_world(self.poses()[kf], dirs)
+        return RayBatch(origins.contiguous(), world.contiguous(), depth, rgb, kf)
 
 
 def sample_frame(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, pose: np.ndarray, n: int,

@@ -1,21 +1,16 @@
 """Mapping: Adam over the residual network on rays from the keyframe database (and the newest frame).
 
-:class:`Mapper` is one optimisation step; :class:`OnlineMapping` is the schedule a run follows: every
-keyframe enters the database, the first frame gets ``warmup_iterations`` steps, then every frame whose
-index is a multiple of ``map_every`` (right after its keyframe entered, with the defaults) ``iterations`` steps, each with ``current_frame_rays`` rays of the newest frame besides the
-``rays_per_step`` keyframe rays.
+:class:`Mapper` is one optimisation step: ``rays_per_step`` keyframe rays plus ``current_frame_rays`` of
+the newest frame. The schedule a run follows is :class:`~taichi_remix.mapping.online.OnlineMap`.
 """
 
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..config import Config, MappingConfig
+from ..config import MappingConfig
 from ..nn.mapper import mapping_loss
-from ..volume.coarse import CoarseGrid
 from .field import MixedField, torch_threads
 from .keyframes import KeyframeDatabase, RayBatch, concat, sample_frame
 
@@ -110,71 +105,3 @@ class Mapper:
         self.optimizer.load_state_dict(state["optimizer"])
         self.steps = int(state["steps"])
         self.generator.set_state(state["generator"])
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """torch.save the network and optimiser state atomically (temporary file, then os.replace)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        try:
-            torch.save(self.state_dict(), tmp)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
-        return path
-
-
-class OnlineMapping:
-    """The residual mapping of a run: keyframe database, mixed field and mapper, fed frame by frame.
-
-    Build it beside the coarse grid; call :meth:`on_frame` after the frame was fused (the coarse grid
-    must already hold the first frame when the field is created).
-
-    Args:
-        cfg: the run's config.
-        coarse: the run's coarse grid.
-        network_only: ablation: the network without the coarse base.
-    """
-
-    def __init__(self, cfg: Config, coarse: CoarseGrid, network_only: bool = False):
-        self.cfg = cfg
-        self.coarse = coarse
-        self.network_only = network_only
-        self.keyframes = KeyframeDatabase(cfg.mapping.keyframe_pixel_fraction, cfg.system.seed)
-        self.field: MixedField | None = None
-        self.mapper: Mapper | None = None
-        self.frames = 0
-
-    def on_frame(self, frame, pose: np.ndarray, keyframe: bool | None = None) -> dict[str, float] | None:
-        """Take in a fused frame at ``pose``; returns the last step's losses when mapping ran."""
-        m = self.cfg.mapping
-        if keyframe is None:
-            keyframe = frame.index % m.keyframe_every == 0
-        if keyframe:
-            self.keyframes.add(frame.depth, frame.rgb, frame.intrinsics, pose, frame.index)
-        self.frames += 1
-        if self.mapper is None:
-            if not len(self.keyframes):
-                return None
-            self.field = MixedField.from_config(self.cfg, self.coarse, pose[:3, 3],
-                                                network_only=self.network_only)
-            self.mapper = Mapper(self.field, self.keyframes, m, self.cfg.system.seed)
-            return self.mapper.warmup(m.warmup_iterations, (frame, pose)) if m.warmup_iterations else None
-        if m.map_every > 0 and frame.index % m.map_every == 0 and m.iterations > 0:
-            for _ in range(m.iterations):
-                self.mapper.step((frame, pose))
-            return self.mapper.last
-        return None
-
-    def csv(self) -> str:
-        """Every mapping step as CSV: step, ms, then the loss terms."""
-        names = ("total", "rgb", "depth", "sdf", "fs", "smooth")
-        rows = ["step,ms," + ",".join(names)]
-        for i, (ms, terms) in enumerate(self.mapper.history if self.mapper else []):
-            rows.append(f"{i},{ms:.2f}," + ",".join(f"{terms.get(n, float('nan')):.6g}" for n in names))
-        return "\n".join(rows) + "\n"
-
-    @property
-    def ms_per_step(self) -> float:
-        """Median milliseconds of a mapping step so far (nan before any)."""
-        return float(np.median(self.mapper.step_ms)) if self.mapper and self.mapper.step_ms else float("nan")

@@ -1,0 +1,191 @@
+"""The online loop of a run: the frontend tracks and fuses every frame, the backend learns the mixed
+map and adjusts the keyframe poses beside it.
+
+Frontend (the calling thread): :class:`~taichi_remix.pipeline.ExplicitPipeline` (tracking against the
+moving volume, fine and coarse fusion; or fusion at ground-truth poses). Backend:
+:class:`~taichi_remix.mapping.online.OnlineMap` (keyframes, mapping, BA, re-fusion), run either inline
+after each frame (``system.deterministic``: one thread, reproducible) or in a worker thread fed through a
+queue. The frontend never runs more than ``system.max_lead_frames`` frames ahead of the oldest frame the
+worker has not finished.
+
+Threads and Taichi: Taichi 1.7.4 is not thread-safe and holds the GIL while a kernel runs, so every
+Taichi call runs under :data:`~taichi_remix.backend.TAICHI_LOCK` (the frontend holds it for a whole
+frame; the worker for each coarse-grid query and re-fusion). The two threads overlap where torch
+computes without the GIL; :attr:`Reconstruction.overlap` measures how much.
+"""
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .backend import TAICHI_LOCK
+from .config import Config
+from .io.frame import Frame
+from .pipeline import ExplicitPipeline, TrackedFrame
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the loop reports after each frame."""
+
+    tracked: TrackedFrame
+    frame: Frame
+    losses: dict[str, float] | None
+    """The last backend step's losses, when the backend ran since the previous report."""
+
+
+class Reconstruction:
+    """One run's frontend and (optional) backend.
+
+    Args:
+        cfg: the run's config.
+        ground_truth: fuse at ground-truth poses instead of tracking (``fuse --poses gt``).
+        residual: learn the mixed field (and run BA, unless ``ba.mode`` is none); None follows
+            ``residual.enabled``.
+        threaded: run the backend in a worker thread; None follows ``not system.deterministic``.
+    """
+
+    def __init__(self, cfg: Config, ground_truth: bool = False, residual: bool | None = None,
+                 threaded: bool | None = None):
+        self.cfg = cfg
+        self.frontend = ExplicitPipeline.from_config(cfg, ground_truth=ground_truth)
+        self.residual = cfg.residual.enabled if residual is None else bool(residual)
+        self.threaded = (not cfg.system.deterministic) if threaded is None else bool(threaded)
+        self.backend = None
+        if self.residual:
+            from .mapping.online import OnlineMap
+
+            threads = cfg.system.mapping_threads or (1 if self.threaded else None)
+            self.backend = OnlineMap(cfg, self.frontend.fusion.coarse, threads=threads)
+        self._worker: _Worker | None = None
+        self.frontend_s = 0.0
+        """Seconds the frontend spent on frames."""
+        self.wall_s = 0.0
+        """Seconds from the first frame to the end of :meth:`finish`."""
+        self._t0: float | None = None
+
+    def process(self, frame: Frame) -> Progress:
+        """Track (or place) and fuse one frame, then hand it to the backend."""
+        if self._t0 is None:
+            self._t0 = time.perf_counter()
+        t0 = time.perf_counter()
+        with TAICHI_LOCK:
+            if self.backend is not None:
+                self.frontend.coarse_correction = self.backend.correction
+            tracked = self.frontend.process(frame)
+        self.frontend_s += time.perf_counter() - t0
+        losses = None
+        if self.backend is not None and tracked.ok:
+            map_pose = self.frontend.coarse_correction @ tracked.pose
+            if self.threaded:
+                if self._worker is None:
+                    self._worker = _Worker(self.backend, self.cfg.system.max_lead_frames)
+                losses = self._worker.submit(frame, tracked.pose, map_pose)
+            else:
+                losses = self.backend.on_frame(frame, tracked.pose, map_pose)
+        return Progress(tracked, frame, losses)
+
+    def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None) -> None:
+        """Process every frame (calling ``progress`` after each), then :meth:`finish`."""
+        try:
+            for frame in frames:
+                report = self.process(frame)
+                if progress is not None:
+                    progress(report)
+        finally:
+            self.finish()
+
+    def finish(self) -> None:
+        """Wait for the backend to take in every submitted frame (re-raising a worker failure)."""
+        if self._worker is not None:
+            self._worker.close()
+        if self._t0 is not None:
+            self.wall_s = time.perf_counter() - self._t0
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return self.frontend.timestamps
+
+    @property
+    def frontend_poses(self) -> np.ndarray:
+        """[N, 4, 4] the poses as tracked (``traj_frontend.txt``)."""
+        return self.frontend.poses
+
+    @property
+    def poses(self) -> np.ndarray:
+        """[N, 4, 4] final poses: frontend poses carried by BA's keyframe corrections (``traj.txt``)."""
+        if self.backend is None:
+            return self.frontend_poses
+        indices = np.array([f.index for f in self.frontend.frames])
+        return self.backend.refined(indices, self.frontend_poses)
+
+    @property
+    def overlap(self) -> float:
+        """Share of the shorter of frontend and backend time that ran at the same time as the other
+        (0: strictly one after the other, 1: fully hidden); nan without a backend."""
+        if self.backend is None or not self.wall_s:
+            return float("nan")
+        shorter = min(self.frontend_s, self.backend.busy_s)
+        if shorter <= 0:
+            return float("nan")
+        return float(np.clip((self.frontend_s + self.backend.busy_s - self.wall_s) / shorter, 0.0, 1.0))
+
+
+class _Worker:
+    """The backend in a thread: frames in through a queue, the frontend held back to a bounded lead."""
+
+    def __init__(self, backend, max_lead: int):
+        self.backend = backend
+        self.max_lead = max(1, int(max_lead))
+        self.jobs: queue.Queue = queue.Queue()
+        self.pending: list[int] = []
+        """Indices of submitted frames the worker has not finished, oldest first."""
+        self.cond = threading.Condition()
+        self.error: BaseException | None = None
+        self.last: dict[str, float] | None = None
+        self.thread = threading.Thread(target=self._loop, name="taichi-remix-backend", daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            frame, pose, map_pose = job
+            try:
+                if self.error is None:
+                    losses = self.backend.on_frame(frame, pose, map_pose)
+                    if losses is not None:
+                        self.last = losses
+            except BaseException as e:  # handed to the frontend thread, which re-raises it
+                self.error = e
+            with self.cond:
+                self.pending.remove(frame.index)
+                self.cond.notify_all()
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def submit(self, frame: Frame, pose: np.ndarray, map_pose: np.ndarray) -> dict[str, float] | None:
+        """Queue a frame; block while the oldest unfinished frame is ``max_lead`` frames behind it.
+        Returns the losses the worker reported since the last call."""
+        self._raise()
+        with self.cond:
+            self.pending.append(frame.index)
+            self.jobs.put((frame, pose, map_pose))
+            self.cond.wait_for(lambda: not self.pending or frame.index - self.pending[0] < self.max_lead
+                               or self.error is not None)
+        self._raise()
+        losses, self.last = self.last, None
+        return losses
+
+    def close(self) -> None:
+        """Drain the queue and stop the thread."""
+        self.jobs.put(None)
+        self.thread.join()
+        self._raise()
