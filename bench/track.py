@@ -27,8 +27,6 @@ import json
 import math
 import os
 import re
-import resource
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -36,17 +34,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import rss_mib, synthetic
 
 SKIP = 2
 """Tracked frames left out of the time statistics (kernels compile on the first tracked frame)."""
 DEPTH_SCALE = 1000.0  # Open3D input depth: uint16 millimetres
 DEPTH_MIN, DEPTH_MAX = 0.1, 6.0  # Open3D ray-cast / odometry / integration depth range, metres
 BLOCK_RESOLUTION = 8
-
-
-def rss_mib() -> float:
-    """Peak resident memory of this process so far (ru_maxrss is KiB on Linux)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def load_cfg(args):
@@ -180,30 +174,6 @@ def worker(args) -> None:
                wall_s=wall, trajectory=str(traj), per_frame_track_ms=r["track_ms"],
                per_frame_total_ms=r["total_ms"])
     print(json.dumps(out))
-
-
-def synthetic(args) -> str:
-    """The cached synthetic sequence of these parameters (generated on first use)."""
-    from taichi_remix.synth import generate
-    from taichi_remix.synth.generate import GENERATOR_VERSION
-
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "taichi-remix" / "bench"
-    key = (f"{args.scene}-{args.frames}f-{args.width}x{args.height}-{args.noise}-seed{args.seed}"
-           f"-v{GENERATOR_VERSION}")
-    path = base / key
-    if (path / "groundtruth.txt").is_file():
-        return str(path)
-    base.mkdir(parents=True, exist_ok=True)
-    print(f"generating {args.frames} synthetic frames into {path} (cached for later runs)", file=sys.stderr)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=base))
-    try:
-        generate(tmp, scene=args.scene, frames=args.frames, width=args.width, height=args.height,
-                 noise=args.noise, seed=args.seed)
-        tmp.rename(path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return str(path)
 
 
 def fmt(v, spec: str = ".1f") -> str:

@@ -44,14 +44,16 @@ def tsdf_loss(tsdf: Tensor, z: Tensor, depth: Tensor, trunc: float) -> Tensor:
     return _ray_mean(((d - z) - tsdf * trunc).square(), band)
 
 
-def free_space_loss(tsdf: Tensor, z: Tensor, depth: Tensor, trunc: float) -> Tensor:
+def free_space_loss(tsdf: Tensor, z: Tensor, depth: Tensor, trunc: float, one_sided: bool = False) -> Tensor:
     """L_fs: samples in front of the band (``z < d - trunc``) are pushed to the truncation value 1.
 
     In truncation units; averaged per ray, then over the rays with such samples. Arguments as
-    in `tsdf_loss`.
+    in `tsdf_loss`; ``one_sided`` penalises only values below 1 (BA with gradient amplification, where
+    free space legitimately reads up to k > 1).
     """
     front = valid_depth(depth)[:, None] & (z < depth[:, None] - trunc)
-    return _ray_mean((tsdf - 1).square(), front)
+    err = (tsdf - 1).clamp(max=0) if one_sided else tsdf - 1
+    return _ray_mean(err.square(), front)
 
 
 def total_loss(
@@ -69,6 +71,7 @@ def total_loss(
     w_sdf: float = 1000.0,
     w_fs: float = 10.0,
     w_smooth: float = 1e-6,
+    free_space_one_sided: bool = False,
 ) -> dict[str, Tensor]:
     """The weighted mapping loss L = sum of lambda_i L_i, and its terms.
 
@@ -79,6 +82,7 @@ def total_loss(
         trunc: truncation distance tr in metres.
         smooth: the hash smoothness term (`ResidualField.smoothness_loss`), or None to leave it out.
         w_rgb, w_depth, w_sdf, w_fs, w_smooth: weights, named as in ``MappingConfig``.
+        free_space_one_sided: see `free_space_loss`.
 
     Returns:
         ``rgb``, ``depth``, ``sdf``, ``fs``, ``smooth`` (unweighted terms) and ``total`` (weighted sum).
@@ -87,7 +91,7 @@ def total_loss(
         "rgb": rgb_loss(rgb, target_rgb),
         "depth": depth_loss(depth, target_depth),
         "sdf": tsdf_loss(tsdf, z, target_depth, trunc),
-        "fs": free_space_loss(tsdf, z, target_depth, trunc),
+        "fs": free_space_loss(tsdf, z, target_depth, trunc, free_space_one_sided),
         "smooth": tsdf.new_zeros(()) if smooth is None else smooth,
     }
     weights = {"rgb": w_rgb, "depth": w_depth, "sdf": w_sdf, "fs": w_fs, "smooth": w_smooth}

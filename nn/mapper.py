@@ -34,11 +34,13 @@ def render_rays(field: Field, origins: Tensor, directions: Tensor, z: Tensor, tr
 def mapping_loss(field: Field, origins: Tensor, directions: Tensor, depth: Tensor, rgb: Tensor, *,
                  trunc: float, surface_samples: int, uniform_samples: int, range_d: float, near: float,
                  far: float, weights: dict[str, float], smooth: Tensor | None = None,
-                 generator: torch.Generator | None = None) -> dict[str, Tensor]:
+                 generator: torch.Generator | None = None, free_space_one_sided: bool = False
+                 ) -> dict[str, Tensor]:
     """The weighted loss of `total_loss` on rays with observed ``depth`` [R] and ``rgb`` [R, 3].
 
     ``weights`` holds ``w_rgb, w_depth, w_sdf, w_fs, w_smooth``.
     """
     z = sample_depths(depth, surface_samples, uniform_samples, range_d, near, far, generator=generator)
     color, rendered, tsdf = render_rays(field, origins, directions, z, trunc)
-    return total_loss(color, rendered, tsdf, z, rgb, depth, trunc, smooth, **weights)
+    return total_loss(color, rendered, tsdf, z, rgb, depth, trunc, smooth, **weights,
+                      free_space_one_sided=free_space_one_sided)

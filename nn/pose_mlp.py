@@ -42,15 +42,10 @@ class PoseMLP(torch.nn.Module):
 
 
 class FreePoses(torch.nn.Module):
-    """Traditional BA: one free 6-D correction per keyframe (capacity grows by doubling).
+    """Traditional BA: one free 6-D correction per keyframe (capacity grows by doubling)."""
 
-    Args:
-        scale: corrections are ``scale * parameter``, so that one learning rate suits both pose models.
-    """
-
-    def __init__(self, scale: float = 0.01, capacity: int = 64) -> None:
+    def __init__(self, capacity: int = 64) -> None:
         super().__init__()
-        self.scale = float(scale)
         self.delta = torch.nn.Parameter(torch.zeros(capacity, 6))
 
     def reserve(self, n: int) -> bool:
@@ -72,7 +67,7 @@ class FreePoses(torch.nn.Module):
         k = aa.shape[0]
         if k > self.delta.shape[0]:
             raise ValueError(f"{k} keyframes but room for {self.delta.shape[0]}: call reserve first")
-        delta = self.scale * self.delta[:k]
+        delta = self.delta[:k]
         delta = delta * anchor_mask(k, delta)
         return aa + delta[:, :3], t + delta[:, 3:]
 

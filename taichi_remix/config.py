@@ -180,7 +180,9 @@ class BAConfig:
     iterations: int = 5
     """BA iterations N_b per mapping call."""
     lr: float = 5e-4
-    """Adam learning rate of the pose MLP (or per-keyframe poses)."""
+    """Adam learning rate of the pose MLP."""
+    tba_lr: float = 1e-3
+    """Adam learning rate of the free per-keyframe corrections (tba; radians and metres)."""
     hidden: int = 256
     """Hidden width of the pose MLP."""
     layers: int = 3
@@ -189,7 +191,7 @@ class BAConfig:
     """Scale of the MLP's 6-D output (0.01 rooms, 1.0 buildings)."""
     amplification: float = 1.0
     """Gradient amplification k: the coarse TSDF is clamped to [-k, k] during BA (1 = off, 2 buildings)."""
-    index_horizon: int = 32
+    index_horizon: int = 4
     """Keyframe count the MLP's index input is first normalised by (doubles when exceeded; see ba.py)."""
     refuse: bool = True
     """Re-fuse keyframes that BA moved into the coarse grid at their corrected poses."""

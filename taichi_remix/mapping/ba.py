@@ -11,10 +11,12 @@ correction per keyframe. Both correct *base poses*: a keyframe's pose when it en
 Index normalisation while streaming: the authors feed ``2 i / n - 1`` with ``n`` the final keyframe
 count, which an online system does not know. Normalising by the current count instead would shift
 every keyframe's input whenever one is added, and with it the correction the MLP has learned for it.
-We normalise by a horizon ``H`` (``ba.index_horizon`` keyframes) that doubles when the database
-outgrows it: inputs stay in [-1, 1] and fixed between doublings. At a doubling the base poses absorb
-the current corrections and the MLP's output layer is zeroed, so no pose moves at that moment; the
-hidden layers keep what they learned.
+We normalise by a horizon ``H`` (``ba.index_horizon`` keyframes, 4) that doubles when the database
+outgrows it: inputs stay in [-1, 1], fixed between doublings, and always spread over at least half of
+it. At a doubling the base poses absorb the current corrections and the MLP's output layer is zeroed,
+so no pose moves at that moment; the hidden layers keep what they learned. The horizon must start
+small: starting at 32 left the first keyframes' inputs 0.06 apart, the MLP could barely tell them
+apart, and a drift injected into 40 synthetic frames stayed at 2.7 cm ATE (1.3 cm starting at 4).
 """
 
 import contextlib
@@ -69,7 +71,7 @@ class BundleAdjuster:
         self.mode = cfg.ba.mode
         b = cfg.ba
         self.model: PoseMLP | FreePoses = (PoseMLP(b.hidden, b.layers, b.pose_scale) if self.mode == "rba"
-                                           else FreePoses(b.pose_scale))
+                                           else FreePoses())
         self.optimizer = self._optimizer()
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.threads = threads
@@ -81,7 +83,8 @@ class BundleAdjuster:
         self.last: dict[str, float] = {}
 
     def _optimizer(self) -> torch.optim.Adam:
-        return torch.optim.Adam(self.model.parameters(), lr=self.cfg.ba.lr, betas=tuple(self.cfg.mapping.betas))
+        lr = self.cfg.ba.lr if self.mode == "rba" else self.cfg.ba.tba_lr
+        return torch.optim.Adam(self.model.parameters(), lr=lr, betas=tuple(self.cfg.mapping.betas))
 
     def _rebase(self) -> None:
         """Fold the current corrections into the base poses and zero the model's output."""
@@ -150,7 +153,7 @@ class BundleAdjuster:
                                  world.contiguous(), depth, rgb, trunc=self.field.trunc,
                                  surface_samples=m.surface_samples, uniform_samples=m.uniform_samples,
                                  range_d=m.range_d, near=m.near, far=m.far, weights=weights,
-                                 generator=self.generator)
+                                 generator=self.generator, free_space_one_sided=k_amp > 1)
             terms["total"].backward()
             self.optimizer.step()
         self.steps += 1
