@@ -100,7 +100,8 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: 
         fine = mixed_mesh(mapping.field)
         mapping.save(checkpoint)
         write_text_atomic(run / "mapping.csv", mapping.csv())
-        click.echo(f"mapping: {mapping.steps('map')} steps, median {mapping.ms_per_step('map'):.0f} ms/step; "
+        click.echo(f"mapping: {mapping.steps('map')} steps, median {mapping.ms_per_step('map'):.0f} ms/step, "
+                   f"then {mapping.steps('final')} final steps; "
                    f"BA ({cfg.ba.mode}): {mapping.steps('ba')} steps, median "
                    f"{mapping.ms_per_step('ba'):.0f} ms/step, {mapping.refused} keyframe re-fusions"
                    + (f"; worker overlap {100 * recon.overlap:.0f} %" if recon.threaded else ""))

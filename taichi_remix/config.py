@@ -141,6 +141,8 @@ class MappingConfig:
     """Mapping iterations N_m per mapping call (3 in lite)."""
     warmup_iterations: int = 200
     """Mapping iterations on the first frame."""
+    final_iterations: int = 100
+    """Mapping iterations over every keyframe after the last frame, before the mesh (all threads)."""
     rays_per_step: int = 2048
     """Rays sampled from the keyframe database per iteration."""
     current_frame_rays: int = 256

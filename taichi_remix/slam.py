@@ -67,6 +67,7 @@ class Reconstruction:
         self.wall_s = 0.0
         """Seconds from the first frame to the end of :meth:`finish`."""
         self._t0: float | None = None
+        self._finished = False
 
     def process(self, frame: Frame) -> Progress:
         """Track (or place) and fuse one frame, then hand it to the backend."""
@@ -100,9 +101,14 @@ class Reconstruction:
             self.finish()
 
     def finish(self) -> None:
-        """Wait for the backend to take in every submitted frame (re-raising a worker failure)."""
+        """Wait for the backend to take in every submitted frame (re-raising a worker failure), then run
+        its final mapping steps (:meth:`~taichi_remix.mapping.online.OnlineMap.finish`)."""
         if self._worker is not None:
-            self._worker.close()
+            worker, self._worker = self._worker, None
+            worker.close()
+        if self.backend is not None and not self._finished:
+            self._finished = True
+            self.backend.finish()
         if self._t0 is not None:
             self.wall_s = time.perf_counter() - self._t0
 

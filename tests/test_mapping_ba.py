@@ -63,7 +63,8 @@ def test_residual_ba_reduces_an_injected_drift(tmp_path, taichi_release_backend)
     before = ate(stamps, np.array([f.gt_pose for f in drifted]), stamps, truth).rmse
     cfg = load_config(config="synthetic", overrides=[
         "mapping.warmup_iterations=100", "mapping.iterations=10", "ba.iterations=10",
-        "mapping.rays_per_step=1024", "mapping.current_frame_rays=128", "ba.mode=rba"])
+        "mapping.rays_per_step=1024", "mapping.current_frame_rays=128", "ba.mode=rba",
+        "mapping.final_iterations=0"])
     recon = Reconstruction(cfg, ground_truth=True, threaded=False)
     recon.run(drifted)
     np.testing.assert_allclose(recon.frontend_poses, [f.gt_pose for f in drifted])  # traj_frontend.txt

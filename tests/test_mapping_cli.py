@@ -12,7 +12,8 @@ from taichi_remix.synth import generate
 pytestmark = pytest.mark.forked
 
 SMALL_MAPPING = ["--set", "mapping.warmup_iterations=6", "--set", "mapping.iterations=2", "--set",
-                 "mapping.rays_per_step=256", "--set", "mapping.current_frame_rays=64"]
+                 "mapping.rays_per_step=256", "--set", "mapping.current_frame_rays=64", "--set",
+                 "mapping.final_iterations=3"]
 SMALL_SEARCH = ["--set", "tracking.pst_sizes=[1024, 512, 256]", "--set", "tracking.templates_per_size=1",
                 "--set", "moving_volume.voxel_size=0.02"]
 
@@ -24,16 +25,17 @@ def test_residual_run_writes_the_mixed_mesh_and_a_checkpoint(tmp_path, taichi_ba
     result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--poses", poses, "--residual", "on",
                                       "--out", str(run), *SMALL_MAPPING, *SMALL_SEARCH], catch_exceptions=False)
     assert result.exit_code == 0, result.output + result.stderr
-    # warm-up on frame 0, then 2 mapping and 5 BA steps at frame 5 (frames 0-9, map_every 5)
-    assert "mapping: 8 steps" in result.stdout and "BA (rba): 5 steps" in result.stdout
+    # warm-up on frame 0, then 2 mapping and 5 BA steps at frame 5 (frames 0-9, map_every 5), 3 at the end
+    assert "mapping: 8 steps" in result.stdout and "then 3 final steps" in result.stdout
+    assert "BA (rba): 5 steps" in result.stdout
     for name in ("mesh.ply", "mesh_coarse.ply", "traj.txt", "traj_frontend.txt", "config.yaml", "timings.csv",
                  "mapping.csv"):
         assert (run / name).is_file(), name
     kinds = [row.split(",")[1] for row in (run / "mapping.csv").read_text().splitlines()[1:]]
-    assert kinds == ["map"] * 8 + ["ba"] * 5
+    assert kinds == ["map"] * 8 + ["ba"] * 5 + ["final"] * 3
     mesh = trimesh.load(run / "mesh.ply", process=False)
     assert len(mesh.faces) > 1000
     state = torch.load(run / "checkpoint" / "residual.pt", weights_only=False)
-    assert state["mapper"]["steps"] == 8 and {"network", "optimizer"} <= set(state["mapper"])
+    assert state["mapper"]["steps"] == 11 and {"network", "optimizer"} <= set(state["mapper"])
     assert state["ba"]["steps"] == 5 and state["ba"]["mode"] == "rba"
     assert not [p for p in (run / "checkpoint").iterdir() if p.name != "residual.pt"]  # no temporary left

@@ -122,6 +122,25 @@ class OnlineMap:
             self._saved_at = len(self.keyframes)
         return last
 
+    def finish(self) -> dict[str, float] | None:
+        """After the last frame: ``mapping.final_iterations`` steps on keyframe rays, with every torch
+        thread (the frontend is done). A schedule that maps rarely (lite) leaves most of the scene
+        under-trained without them: on the 300-frame 640x480 room the lite mesh was less accurate than
+        the coarse grid's. Returns the last step's losses (None when none ran)."""
+        if self.mapper is None or self.cfg.mapping.final_iterations <= 0:
+            return None
+        t0 = time.perf_counter()
+        threads, self.mapper.threads = self.mapper.threads, None
+        try:
+            last = None
+            for _ in range(self.cfg.mapping.final_iterations):
+                last = self.mapper.step()
+                self.history.append(("final", self.mapper.step_ms[-1], last))
+        finally:
+            self.mapper.threads = threads
+            self.busy_s += time.perf_counter() - t0
+        return last
+
     def apply_corrections(self) -> None:
         """Write BA's poses into the database (and re-fuse the keyframes that moved into the coarse grid)."""
         poses = self.ba.corrected_poses()
@@ -151,14 +170,14 @@ class OnlineMap:
         return out
 
     def csv(self) -> str:
-        """Every mapping and BA step as CSV: step, kind, ms, then the loss terms."""
+        """Every mapping, BA and final step as CSV: step, kind (map, ba, final), ms, then the loss terms."""
         rows = ["step,kind,ms," + ",".join(CSV_TERMS)]
         for i, (kind, ms, terms) in enumerate(self.history):
             rows.append(f"{i},{kind},{ms:.2f}," + ",".join(f"{terms.get(n, float('nan')):.6g}" for n in CSV_TERMS))
         return "\n".join(rows) + "\n"
 
     def ms_per_step(self, kind: str = "map") -> float:
-        """Median milliseconds of a ``map`` or ``ba`` step so far (nan before any)."""
+        """Median milliseconds of a ``map``, ``ba`` or ``final`` step so far (nan before any)."""
         ms = [h[1] for h in self.history if h[0] == kind]
         return float(np.median(ms)) if ms else float("nan")
 
