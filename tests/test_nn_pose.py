@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 import torch
-
-from taichi_remix.geometry import so3_exp as so3_exp_np
 from taichi_remix.nn.lie import pose_matrix, so3_exp, so3_log
 from taichi_remix.nn.pose_mlp import FreePoses, PoseMLP
+
+from taichi_remix.geometry import so3_exp as so3_exp_np
 
 pytestmark = pytest.mark.forked  # torch in the pytest parent breaks OpenMP in later forked tests
 
