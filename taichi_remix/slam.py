@@ -14,6 +14,7 @@ frame; the worker for each coarse-grid query and re-fusion). The two threads ove
 computes without the GIL; :attr:`Reconstruction.overlap` measures how much.
 """
 
+import contextlib
 import queue
 import threading
 import time
@@ -91,14 +92,24 @@ class Reconstruction:
         return Progress(tracked, frame, losses)
 
     def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None) -> None:
-        """Process every frame (calling ``progress`` after each), then :meth:`finish`."""
+        """Process every frame (calling ``progress`` after each), then :meth:`finish`. On an error the
+        worker is stopped without the final mapping pass and the error propagates."""
         try:
             for frame in frames:
                 report = self.process(frame)
                 if progress is not None:
                     progress(report)
-        finally:
-            self.finish()
+        except BaseException:
+            self.stop()
+            raise
+        self.finish()
+
+    def stop(self) -> None:
+        """Stop the worker after the frames it holds, without raising its failure or mapping further."""
+        worker, self._worker = self._worker, None
+        if worker is not None:
+            with contextlib.suppress(BaseException):
+                worker.close()
 
     def finish(self) -> None:
         """Wait for the backend to take in every submitted frame (re-raising a worker failure), then run

@@ -52,3 +52,25 @@ def test_a_worker_failure_is_raised_in_the_frontend():
     worker.jobs.put(None)
     worker.thread.join(timeout=5)
     assert not worker.thread.is_alive()
+
+
+def test_a_failing_frame_source_stops_the_worker_without_the_final_pass():
+    from taichi_remix.slam import Reconstruction
+
+    class Backend(SlowBackend):
+        finished = False
+
+        def finish(self):
+            self.finished = True
+
+    recon = Reconstruction.__new__(Reconstruction)  # only the worker bookkeeping matters here
+    recon.backend, recon._worker, recon._finished, recon._t0 = Backend(), None, False, None
+    recon._worker = _Worker(recon.backend, max_lead=2)
+
+    def frames():
+        yield from ()
+        raise OSError("disk gone")
+
+    with pytest.raises(OSError, match="disk gone"):
+        recon.run(frames())
+    assert recon._worker is None and not recon.backend.finished
