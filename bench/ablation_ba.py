@@ -13,8 +13,10 @@ mixed mesh's accuracy and completion ratio at 5 cm when ``--mesh`` is given.
 
 import argparse
 import dataclasses
+import multiprocessing
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +41,26 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     args = ap.parse_args()
 
+    table = {}
+    for scene in args.scenes:  # each scene in a fresh process: Taichi 1.7.4 holds ~16 pointer SNodes per process
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            table[scene] = pool.submit(run_scene, args, scene).result()
+
+    drift_note = (f", injected drift {1000 * args.drift:.1f} mm + {args.drift_deg:.3f} deg per frame"
+                  if args.drift or args.drift_deg else "")
+    print(f"\nATE RMSE (cm), {args.frames} frames {args.width}x{args.height}, noise {args.noise}{drift_note}, "
+          f"GA k = {args.k}")
+    names = ["frontend"] + [v[0] for v in VARIANTS]
+    print("| scene | " + " | ".join(names) + " |")
+    print("|---" * (len(names) + 1) + "|")
+    for scene, row in table.items():
+        print(f"| {scene} | " + " | ".join(f"{100 * row[n]:.2f}" for n in names) + " |")
+    print(f"peak RSS {max(row['peak_rss_mib'] for row in table.values()):.0f} MiB (largest scene process)")
+
+
+def run_scene(args, scene: str) -> dict:
+    """Track ``scene`` once and run every variant on its poses: {column: ATE in metres, mesh figures, peak
+    memory of this process}."""
     from taichi_remix.backend import init_backend
 
     init_backend("cpu")
@@ -50,48 +72,36 @@ def main() -> None:
     from taichi_remix.slam import Reconstruction
 
     drift = se3_exp(np.array([args.drift, 0.0, 0.0, 0.0, np.radians(args.drift_deg), 0.0]))
-    table = {}
-    for scene in args.scenes:
-        args.scene = scene
-        path = Path(synthetic(args))
-        frames = list(open_sequence(str(path)))
-        truth = np.array([f.gt_pose for f in frames])
-        stamps = np.array([f.timestamp for f in frames])
-        cfg = load_config(config="synthetic", overrides=args.set)
+    args.scene = scene
+    path = Path(synthetic(args))
+    frames = list(open_sequence(str(path)))
+    truth = np.array([f.gt_pose for f in frames])
+    stamps = np.array([f.timestamp for f in frames])
+    cfg = load_config(config="synthetic", overrides=args.set)
+    t0 = time.perf_counter()
+    front = ExplicitPipeline.from_config(cfg)
+    front.run(frames)
+    poses = np.array([p @ np.linalg.matrix_power(drift, i) for i, p in enumerate(front.poses)])
+    ok = {f.index for f in front.frames if f.ok}
+    given = [dataclasses.replace(f, gt_pose=poses[f.index] if f.index in ok else None) for f in frames]
+    row = {"frontend": ate(stamps, poses, stamps, truth).rmse}
+    print(f"{scene}: tracked {len(frames)} frames in {time.perf_counter() - t0:.0f} s, frontend ATE "
+          f"{100 * row['frontend']:.2f} cm", file=sys.stderr, flush=True)
+    for name, mode, k in VARIANTS:
+        vcfg = load_config(config="synthetic", overrides=[*args.set, f"ba.mode={mode}",
+                                                          f"ba.amplification={args.k if k is None else k}"])
         t0 = time.perf_counter()
-        front = ExplicitPipeline.from_config(cfg)
-        front.run(frames)
-        poses = np.array([p @ np.linalg.matrix_power(drift, i) for i, p in enumerate(front.poses)])
-        ok = {f.index for f in front.frames if f.ok}
-        given = [dataclasses.replace(f, gt_pose=poses[f.index] if f.index in ok else None) for f in frames]
-        row = {"frontend": ate(stamps, poses, stamps, truth).rmse}
-        print(f"{scene}: tracked {len(frames)} frames in {time.perf_counter() - t0:.0f} s, frontend ATE "
-              f"{100 * row['frontend']:.2f} cm", file=sys.stderr, flush=True)
-        for name, mode, k in VARIANTS:
-            vcfg = load_config(config="synthetic", overrides=[*args.set, f"ba.mode={mode}",
-                                                              f"ba.amplification={args.k if k is None else k}"])
-            t0 = time.perf_counter()
-            recon = Reconstruction(vcfg, ground_truth=True, residual=True, threaded=False)
-            recon.run(given)
-            row[name] = ate(stamps, recon.poses, stamps, truth).rmse
-            extra = ""
-            if args.mesh:
-                row[name + " mesh"] = mesh_figures(recon, path)
-                extra = ", accuracy {:.2f} cm, ratio@5cm {:.3f}".format(*row[name + " mesh"])
-            print(f"  {name}: ATE {100 * row[name]:.2f} cm{extra} ({time.perf_counter() - t0:.0f} s, "
-                  f"{recon.backend.refused} re-fusions)", file=sys.stderr, flush=True)
-        table[scene] = row
-
-    drift_note = (f", injected drift {1000 * args.drift:.1f} mm + {args.drift_deg:.3f} deg per frame"
-                  if args.drift or args.drift_deg else "")
-    print(f"\nATE RMSE (cm), {args.frames} frames {args.width}x{args.height}, noise {args.noise}{drift_note}, "
-          f"GA k = {args.k}")
-    names = ["frontend"] + [v[0] for v in VARIANTS]
-    print("| scene | " + " | ".join(names) + " |")
-    print("|---" * (len(names) + 1) + "|")
-    for scene, row in table.items():
-        print(f"| {scene} | " + " | ".join(f"{100 * row[n]:.2f}" for n in names) + " |")
-    print(f"peak RSS {rss_mib():.0f} MiB")
+        recon = Reconstruction(vcfg, ground_truth=True, residual=True, threaded=False)
+        recon.run(given)
+        row[name] = ate(stamps, recon.poses, stamps, truth).rmse
+        extra = ""
+        if args.mesh:
+            row[name + " mesh"] = mesh_figures(recon, path)
+            extra = ", accuracy {:.2f} cm, ratio@5cm {:.3f}".format(*row[name + " mesh"])
+        print(f"  {name}: ATE {100 * row[name]:.2f} cm{extra} ({time.perf_counter() - t0:.0f} s, "
+              f"{recon.backend.refused} re-fusions)", file=sys.stderr, flush=True)
+    row["peak_rss_mib"] = rss_mib()
+    return row
 
 
 def mesh_figures(recon, seq: Path) -> tuple[float, float]:
