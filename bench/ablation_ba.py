@@ -14,13 +14,14 @@ mixed mesh's accuracy and completion ratio at 5 cm when ``--mesh`` is given.
 import argparse
 import dataclasses
 import multiprocessing
+import resource
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from common import rss_mib, synthetic
+from common import synthetic
 
 VARIANTS = [("no BA", "none", 1.0), ("TBA", "tba", 1.0), ("RBA", "rba", 1.0), ("TBA+GA", "tba", None),
             ("RBA+GA", "rba", None)]
@@ -42,9 +43,17 @@ def main() -> None:
     args = ap.parse_args()
 
     table = {}
-    for scene in args.scenes:  # each scene in a fresh process: Taichi 1.7.4 holds ~16 pointer SNodes per process
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            table[scene] = pool.submit(run_scene, args, scene).result()
+    for scene in args.scenes:
+        args.scene = scene
+        poses, ok = in_fresh_process(track_scene, args)
+        row = {"frontend": in_fresh_process(evaluate, args, poses, ok, None)}
+        print(f"{scene}: frontend ATE {100 * row['frontend']:.2f} cm", file=sys.stderr, flush=True)
+        for name, mode, k in VARIANTS:
+            t0 = time.perf_counter()
+            row[name], extra = in_fresh_process(run_variant, args, poses, ok, mode, args.k if k is None else k)
+            print(f"  {name}: ATE {100 * row[name]:.2f} cm{extra} ({time.perf_counter() - t0:.0f} s)",
+                  file=sys.stderr, flush=True)
+        table[scene] = row
 
     drift_note = (f", injected drift {1000 * args.drift:.1f} mm + {args.drift_deg:.3f} deg per frame"
                   if args.drift or args.drift_deg else "")
@@ -55,53 +64,66 @@ def main() -> None:
     print("|---" * (len(names) + 1) + "|")
     for scene, row in table.items():
         print(f"| {scene} | " + " | ".join(f"{100 * row[n]:.2f}" for n in names) + " |")
-    print(f"peak RSS {max(row['peak_rss_mib'] for row in table.values()):.0f} MiB (largest scene process)")
+    print(f"peak RSS {resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024:.0f} MiB (largest run)")
 
 
-def run_scene(args, scene: str) -> dict:
-    """Track ``scene`` once and run every variant on its poses: {column: ATE in metres, mesh figures, peak
-    memory of this process}."""
+def in_fresh_process(fn, *args):
+    """``fn(*args)`` in a new process: Taichi 1.7.4 crashes once a process holds ~16 pointer SNodes, and
+    every run builds three volumes."""
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def _frames(args):
+    from taichi_remix.io.sequence import open_sequence
+
+    path = Path(synthetic(args))
+    return path, list(open_sequence(str(path)))
+
+
+def track_scene(args) -> tuple[np.ndarray, set[int]]:
+    """The frontend's poses [N, 4, 4] with the injected drift, and the indices of well-tracked frames."""
     from taichi_remix.backend import init_backend
 
     init_backend("cpu")
     from taichi_remix.config import load_config
-    from taichi_remix.eval.ate import ate
     from taichi_remix.geometry import se3_exp
-    from taichi_remix.io.sequence import open_sequence
     from taichi_remix.pipeline import ExplicitPipeline
+
+    _, frames = _frames(args)
+    front = ExplicitPipeline.from_config(load_config(config="synthetic", overrides=args.set))
+    front.run(frames)
+    drift = se3_exp(np.array([args.drift, 0.0, 0.0, 0.0, np.radians(args.drift_deg), 0.0]))
+    poses = np.array([p @ np.linalg.matrix_power(drift, i) for i, p in enumerate(front.poses)])
+    return poses, {f.index for f in front.frames if f.ok}
+
+
+def evaluate(args, poses, ok, _) -> float:
+    """ATE RMSE in metres of ``poses`` against the scene's ground truth."""
+    from taichi_remix.eval.ate import ate
+
+    _, frames = _frames(args)
+    stamps = np.array([f.timestamp for f in frames])
+    return ate(stamps, poses, stamps, np.array([f.gt_pose for f in frames])).rmse
+
+
+def run_variant(args, poses, ok, mode: str, k: float) -> tuple[float, str]:
+    """The backend with ``ba.mode=mode`` and amplification ``k`` on the frontend's poses: (ATE, mesh text)."""
+    from taichi_remix.backend import init_backend
+
+    init_backend("cpu")
+    from taichi_remix.config import load_config
     from taichi_remix.slam import Reconstruction
 
-    drift = se3_exp(np.array([args.drift, 0.0, 0.0, 0.0, np.radians(args.drift_deg), 0.0]))
-    args.scene = scene
-    path = Path(synthetic(args))
-    frames = list(open_sequence(str(path)))
-    truth = np.array([f.gt_pose for f in frames])
-    stamps = np.array([f.timestamp for f in frames])
-    cfg = load_config(config="synthetic", overrides=args.set)
-    t0 = time.perf_counter()
-    front = ExplicitPipeline.from_config(cfg)
-    front.run(frames)
-    poses = np.array([p @ np.linalg.matrix_power(drift, i) for i, p in enumerate(front.poses)])
-    ok = {f.index for f in front.frames if f.ok}
+    path, frames = _frames(args)
     given = [dataclasses.replace(f, gt_pose=poses[f.index] if f.index in ok else None) for f in frames]
-    row = {"frontend": ate(stamps, poses, stamps, truth).rmse}
-    print(f"{scene}: tracked {len(frames)} frames in {time.perf_counter() - t0:.0f} s, frontend ATE "
-          f"{100 * row['frontend']:.2f} cm", file=sys.stderr, flush=True)
-    for name, mode, k in VARIANTS:
-        vcfg = load_config(config="synthetic", overrides=[*args.set, f"ba.mode={mode}",
-                                                          f"ba.amplification={args.k if k is None else k}"])
-        t0 = time.perf_counter()
-        recon = Reconstruction(vcfg, ground_truth=True, residual=True, threaded=False)
-        recon.run(given)
-        row[name] = ate(stamps, recon.poses, stamps, truth).rmse
-        extra = ""
-        if args.mesh:
-            row[name + " mesh"] = mesh_figures(recon, path)
-            extra = ", accuracy {:.2f} cm, ratio@5cm {:.3f}".format(*row[name + " mesh"])
-        print(f"  {name}: ATE {100 * row[name]:.2f} cm{extra} ({time.perf_counter() - t0:.0f} s, "
-              f"{recon.backend.refused} re-fusions)", file=sys.stderr, flush=True)
-    row["peak_rss_mib"] = rss_mib()
-    return row
+    cfg = load_config(config="synthetic", overrides=[*args.set, f"ba.mode={mode}", f"ba.amplification={k}"])
+    recon = Reconstruction(cfg, ground_truth=True, residual=True, threaded=False)
+    recon.run(given)
+    extra = f", {recon.backend.refused} re-fusions"
+    if args.mesh:
+        extra += ", accuracy {:.2f} cm, ratio@5cm {:.3f}".format(*mesh_figures(recon, path))
+    return evaluate(args, recon.poses, ok, None), extra
 
 
 def mesh_figures(recon, seq: Path) -> tuple[float, float]:
