@@ -46,7 +46,7 @@ def main() -> None:
     for scene in args.scenes:
         args.scene = scene
         poses, ok = in_fresh_process(track_scene, args)
-        row = {"frontend": in_fresh_process(evaluate, args, poses, ok, None)}
+        row = {"frontend": in_fresh_process(evaluate, args, poses)}
         print(f"{scene}: frontend ATE {100 * row['frontend']:.2f} cm", file=sys.stderr, flush=True)
         for name, mode, k in VARIANTS:
             t0 = time.perf_counter()
@@ -98,7 +98,7 @@ def track_scene(args) -> tuple[np.ndarray, set[int]]:
     return poses, {f.index for f in front.frames if f.ok}
 
 
-def evaluate(args, poses, ok, _) -> float:
+def evaluate(args, poses) -> float:
     """ATE RMSE in metres of ``poses`` against the scene's ground truth."""
     from taichi_remix.eval.ate import ate
 
@@ -123,7 +123,7 @@ def run_variant(args, poses, ok, mode: str, k: float) -> tuple[float, str]:
     extra = f", {recon.backend.refused} re-fusions"
     if args.mesh:
         extra += ", accuracy {:.2f} cm, ratio@5cm {:.3f}".format(*mesh_figures(recon, path))
-    return evaluate(args, recon.poses, ok, None), extra
+    return evaluate(args, recon.poses), extra
 
 
 def mesh_figures(recon, seq: Path) -> tuple[float, float]:
