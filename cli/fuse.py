@@ -23,33 +23,43 @@ ATE_EVERY = 10  # frames between running-ATE updates on the progress line
 @click.option("--ba", type=click.Choice(["none", "tba", "rba"]), default=None,
               help="Bundle adjustment beside mapping: residual pose MLP (rba), free per-keyframe poses "
                    "(tba) or none. Default: ba.mode of the config (rba).")
+@click.option("--eval/--no-eval", "evaluate", default=True, show_default=True,
+              help="Evaluate the run at the end (as taichi-remix eval with its defaults): metrics.json "
+                   "and the pictures.")
+@click.option("--gt-mesh", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Ground-truth mesh or point cloud for the evaluation (default: SEQ/gt_mesh.ply).")
 @sequence_options
 @config_options
 @click.pass_context
 def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: str | None, ba: str | None,
-         preset: str | None, config_file: str | None, overrides: tuple[str, ...], **seq_options) -> None:
+         evaluate: bool, gt_mesh: Path | None, preset: str | None, config_file: str | None,
+         overrides: tuple[str, ...], **seq_options) -> None:
     """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame, after
     bundle adjustment), traj_frontend.txt (the poses as tracked), mesh.ply (the mixed field; with
     --residual off the fine TSDF volume), mesh_coarse.ply (the coarse grid), config.yaml, tracking.csv
     (per-frame fitness, valid points, flags, final search size), timings.csv and, with the residual,
     mapping.csv (milliseconds and losses of every mapping and BA step) and checkpoint/residual.pt
-    (network, optimiser and pose-model state).
+    (network, optimiser and pose-model state), run.json (what the run read); then evaluates it like
+    ``taichi-remix eval``: metrics.json (with timing and peak memory), trajectory.png, mesh_error.ply, views/.
 
     \b
     Example:
       taichi-remix synth demo --frames 60 && taichi-remix fuse demo --out runs/demo
     """
+    import json
+
     import numpy as np
     from tqdm import tqdm
 
     from taichi_remix.backend import init_backend
     from taichi_remix.config import dataset_config_for, load_config, write_config
-    from taichi_remix.errors import UserError, warn
+    from taichi_remix.errors import UserError, notice, warn
     from taichi_remix.eval.ate import ate
+    from taichi_remix.eval.report import evaluate_run, summary
     from taichi_remix.io.atomic import write_text_atomic
     from taichi_remix.io.mesh import write_ply
     from taichi_remix.io.trajectory import write_tum
-    from taichi_remix.run_folder import make_run_dir
+    from taichi_remix.run_folder import ground_truth_mesh, make_run_dir, run_info, write_record
     from taichi_remix.slam import Reconstruction
     from taichi_remix.volume.mesh import extract_mesh
 
@@ -61,6 +71,8 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: 
     cfg = load_config(preset, config_name, [*overrides, *flags])
     backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
     run = make_run_dir(out)
+    write_record(run, seq, seq_options, command="fuse", poses=poses, preset=preset, config=config_name,
+                 overrides=[*overrides, *flags])
     write_config(cfg, run / "config.yaml", header=f"taichi-remix fuse {seq} --poses {poses}\n"
                  f"preset {preset or 'default'}, config {config_name or 'none'}, overrides {list(overrides)}")
     gt = [(r.timestamp, r.gt_pose) for r in sequence.records if r.gt_pose is not None]
@@ -123,12 +135,18 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: 
                  f"see {run / 'tracking.csv'}")
     elif flagged:
         warn(f"{len(flagged)} frame(s) without a ground-truth pose were not fused (first: frame {flagged[0]})")
-    if gt and tracking:
-        result = ate(stamps, recon.poses, gt_t, gt_T)
-        front = ate(stamps, recon.frontend_poses, gt_t, gt_T)
-        click.echo(f"ATE RMSE {100 * result.rmse:.2f} cm over {result.matched} frames"
-                   + (f" (frontend {100 * front.rmse:.2f} cm)" if mapping is not None else ""))
+    info = run_info(cfg, recon, elapsed, backend)
+    if evaluate:
+        if not gt:
+            notice(f"{seq}: no ground-truth poses, so only the rendering metrics are computed")
+        click.echo(summary(evaluate_run(run, sequence, ground_truth_mesh(seq, gt_mesh), run_info=info)))
+    else:
+        write_text_atomic(run / "metrics.json", json.dumps({"run": info}, indent=2) + "\n")
+        if gt and tracking:
+            result = ate(stamps, recon.poses, gt_t, gt_T)
+            click.echo(f"ATE RMSE {100 * result.rmse:.2f} cm over {result.matched} frames")
     click.echo(f"wrote {run}: traj.txt, traj_frontend.txt, mesh.ply ({len(fine.faces)} faces), mesh_coarse.ply "
-               f"({len(coarse.faces)} faces), config.yaml, timings.csv"
+               f"({len(coarse.faces)} faces), config.yaml, run.json, metrics.json, timings.csv"
                + (", tracking.csv" if tracking else "")
-               + (", mapping.csv, checkpoint/residual.pt" if mapping is not None and mapping.mapper else ""))
+               + (", mapping.csv, checkpoint/residual.pt" if mapping is not None and mapping.mapper else "")
+               + (", trajectory.png, mesh_error.ply, views/" if evaluate else ""))

@@ -13,6 +13,7 @@ import click
 from taichi_remix import __version__
 from taichi_remix.errors import UserError
 
+from .evaluate import evaluate
 from .fuse import fuse
 from .options import config_options, open_from_options, sequence_options
 
@@ -124,6 +125,7 @@ def backend(ctx: click.Context) -> None:
 
 
 cli.add_command(fuse)
+cli.add_command(evaluate)
 
 
 def main() -> None:

@@ -4,6 +4,7 @@ import pytest
 import torch
 import trimesh
 from click.testing import CliRunner
+from small_runs import SMALL_MAPPING, SMALL_SEARCH
 from taichi_remix.cli.main import cli
 
 from taichi_remix.synth import generate
@@ -11,11 +12,6 @@ from taichi_remix.synth import generate
 # Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
 pytestmark = pytest.mark.forked
 
-SMALL_MAPPING = ["--set", "mapping.warmup_iterations=6", "--set", "mapping.iterations=2", "--set",
-                 "mapping.rays_per_step=256", "--set", "mapping.current_frame_rays=64", "--set",
-                 "mapping.final_iterations=3"]
-SMALL_SEARCH = ["--set", "tracking.pst_sizes=[1024, 512, 256]", "--set", "tracking.templates_per_size=1",
-                "--set", "moving_volume.voxel_size=0.02"]
 
 
 @pytest.mark.parametrize("poses", ["gt", pytest.param("tracked", marks=pytest.mark.slow)])

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from small_runs import SMALL_SEARCH
 from taichi_remix.cli.main import cli
 
 from taichi_remix.eval.ate import ate_from_files
@@ -11,9 +12,6 @@ from taichi_remix.synth import generate
 
 # Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
 pytestmark = pytest.mark.forked
-
-SMALL_SEARCH = ["--set", "tracking.pst_sizes=[1024, 512, 256]", "--set", "tracking.templates_per_size=1",
-                "--set", "moving_volume.voxel_size=0.02"]
 
 
 def test_tracked_run_writes_the_trajectory_and_stays_on_ground_truth(tmp_path, taichi_backend):

@@ -1,1 +1,1 @@
-"""Evaluation: trajectory error (ATE), and later mesh and rendering metrics."""
+"""Evaluation: trajectory (ATE, RPE), culled mesh and rendering metrics, pictures, metrics.json."""

@@ -60,6 +60,23 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple
     return R, mu_d - s * R @ mu_s, s
 
 
+def match(est_stamps: np.ndarray, gt_stamps: np.ndarray, max_diff: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (into the estimate, into the ground truth) as evo associates them: the shorter
+    trajectory's stamps are matched to the longer's.
+
+    Raises:
+        ValueError: no stamps match within ``max_diff`` seconds.
+    """
+    est_stamps, gt_stamps = np.asarray(est_stamps, float), np.asarray(gt_stamps, float)
+    if len(est_stamps) <= len(gt_stamps):
+        i_est, i_gt = associate(est_stamps, gt_stamps, max_diff)
+    else:
+        i_gt, i_est = associate(gt_stamps, est_stamps, max_diff)
+    if len(i_est) == 0:
+        raise ValueError(f"no matching timestamps within {max_diff} s between estimate and ground truth")
+    return i_est, i_gt
+
+
 @dataclass(frozen=True)
 class ATEResult:
     """Translation errors after alignment, in metres."""
@@ -84,19 +101,14 @@ def ate(est_stamps: np.ndarray, est_poses: np.ndarray, gt_stamps: np.ndarray, gt
         align: bool = True, with_scale: bool = False, max_diff: float = 0.01) -> ATEResult:
     """ATE of an estimated trajectory against ground truth (camera-to-world poses [N, 4, 4]).
 
-    The shorter trajectory's stamps are matched to the longer's (as evo does); the estimate's positions
-    are aligned onto the ground truth (rigidly, or with scale) unless ``align`` is False.
+    Poses are paired by :func:`match`; the estimate's positions are aligned onto the ground truth
+    (rigidly, or with scale) unless ``align`` is False.
 
     Raises:
         ValueError: no matching timestamps, or too few to align.
     """
-    est_stamps, gt_stamps = np.asarray(est_stamps, float), np.asarray(gt_stamps, float)
-    if len(est_stamps) <= len(gt_stamps):
-        i_est, i_gt = associate(est_stamps, gt_stamps, max_diff)
-    else:
-        i_gt, i_est = associate(gt_stamps, est_stamps, max_diff)
-    if len(i_est) == 0:
-        raise ValueError(f"no matching timestamps within {max_diff} s between estimate and ground truth")
+    est_stamps = np.asarray(est_stamps, float)
+    i_est, i_gt = match(est_stamps, gt_stamps, max_diff)
     p_est = np.asarray(est_poses)[i_est, :3, 3]
     p_gt = np.asarray(gt_poses)[i_gt, :3, 3]
     T = np.eye(4)

@@ -2,14 +2,22 @@
 
 Both surfaces are compared as point samples: a mesh is sampled uniformly by area (``spacing`` apart on
 average), a point cloud is used as it is. Distances are nearest-neighbour distances (scipy's KD-tree).
-Culling by frustum and ground-truth depth (the paper's protocol) is a separate step, applied before.
+Culling by frustum and depth (the paper's protocol, :mod:`.culling`) and an optional ICP pre-alignment
+are applied to the samples first (:func:`compare_surfaces`).
 """
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
+
+from ..geometry import Intrinsics
+from .culling import TOLERANCE, seen_mask
+
+Views = Callable[[], Iterable[tuple[np.ndarray, np.ndarray]]]
+"""A fresh iterator of (depth image, camera-to-world pose) pairs on each call (see :func:`.culling.seen_mask`)."""
 
 
 @dataclass(frozen=True)
@@ -59,3 +67,48 @@ def mesh_metrics(reconstruction: np.ndarray, truth: np.ndarray, threshold: float
     f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
     return MeshMetrics(float(d_acc.mean()), float(d_comp.mean()), float(np.mean(d_comp < 0.05)),
                        float(np.mean(d_comp < 0.10)), precision, recall, f1, threshold)
+
+
+@dataclass(frozen=True)
+class SurfaceComparison:
+    """:func:`compare_surfaces`' result."""
+
+    metrics: MeshMetrics
+    vertex_error: np.ndarray
+    """[V] distance of each reconstruction vertex to the culled ground truth (nan: culled, or a cloud)."""
+    alignment: np.ndarray
+    """4x4 rigid ICP transform applied to the reconstruction (identity without ICP)."""
+    samples: tuple[int, int]
+    """Culled sample counts (reconstruction, ground truth)."""
+
+
+def culled_samples(geometry: trimesh.Trimesh | trimesh.PointCloud, views: Views, intrinsics: Intrinsics,
+                   spacing: float = 0.01, tolerance: float = TOLERANCE) -> np.ndarray:
+    """Surface samples of ``geometry`` (:func:`surface_samples`) that some view saw (:func:`.culling.seen_mask`)."""
+    points = surface_samples(geometry, spacing)
+    return points[seen_mask(points, views(), intrinsics, tolerance)]
+
+
+def compare_surfaces(reconstruction: trimesh.Trimesh | trimesh.PointCloud, truth: np.ndarray, views: Views,
+                     intrinsics: Intrinsics, spacing: float = 0.01, icp: bool = False, threshold: float = 0.05,
+                     tolerance: float = TOLERANCE) -> SurfaceComparison:
+    """Sample the reconstruction, cull it with its views (the estimated poses), optionally ICP-align it
+    onto ``truth`` (the culled ground-truth samples, :func:`culled_samples` at the ground-truth poses), and
+    measure.
+
+    Raises:
+        ValueError: a surface is empty after culling.
+    """
+    rec = culled_samples(reconstruction, views, intrinsics, spacing, tolerance)
+    if len(rec) == 0 or len(truth) == 0:
+        raise ValueError(f"{'reconstruction' if len(rec) == 0 else 'ground truth'} is empty after culling")
+    align = np.eye(4)
+    if icp:
+        align, rec, _ = trimesh.registration.icp(rec, truth, max_iterations=30, reflection=False, scale=False)
+    vertices = np.asarray(reconstruction.vertices, dtype=np.float64)
+    vertex_error = np.full(len(vertices), np.nan)
+    if isinstance(reconstruction, trimesh.Trimesh) and len(vertices):
+        kept = seen_mask(vertices, views(), intrinsics, tolerance)
+        moved = vertices[kept] @ align[:3, :3].T + align[:3, 3]
+        vertex_error[kept] = cKDTree(truth).query(moved, workers=-1)[0]
+    return SurfaceComparison(mesh_metrics(rec, truth, threshold), vertex_error, align, (len(rec), len(truth)))
