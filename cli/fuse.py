@@ -59,7 +59,7 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: 
     from taichi_remix.io.atomic import write_text_atomic
     from taichi_remix.io.mesh import write_ply
     from taichi_remix.io.trajectory import write_tum
-    from taichi_remix.run_folder import ground_truth_mesh, make_run_dir, run_info, write_record
+    from taichi_remix.run_folder import frame_ranges, ground_truth_mesh, make_run_dir, run_info, write_record
     from taichi_remix.slam import Reconstruction
     from taichi_remix.volume.mesh import extract_mesh
 
@@ -94,10 +94,15 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: 
             if gt and poses == "tracked" and n % ATE_EVERY == 0 and n >= 3:
                 try:
                     err = ate(recon.timestamps, recon.frontend_poses, gt_t, gt_T).rmse
-                    status["ate"] = f"ATE {100 * err:.2f} cm, flagged {len(recon.frontend.flagged())}"
+                    status["ate"] = f"ATE {100 * err:.2f} cm"
                 except ValueError:
                     pass
-            bar.set_postfix_str(", ".join(status.values()), refresh=False)
+            lost = recon.frontend.lost_since
+            status["lost"] = f"LOST since frame {lost}" if lost is not None else ""
+            if n % ATE_EVERY == 0:
+                flagged = len(recon.frontend.flagged())
+                status["untracked"] = f"{flagged} untracked" if flagged else ""
+            bar.set_postfix_str(", ".join(v for v in status.values() if v), refresh=False)
 
         recon.run(sequence, progress)
         elapsed = bar.format_dict["elapsed"]
@@ -131,8 +136,9 @@ def fuse(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: 
     if tracking:
         write_text_atomic(run / "tracking.csv", recon.frontend.tracking_csv())
         if flagged:
-            warn(f"{len(flagged)} frame(s) could not be tracked and were not fused (first: frame {flagged[0]}); "
-                 f"see {run / 'tracking.csv'}")
+            ranges = ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in frame_ranges(flagged))
+            warn(f"{len(flagged)} frame(s) could not be tracked and were not fused (frames {ranges}; poses "
+                 f"interpolated across each gap); see {run / 'tracking.csv'}")
     elif flagged:
         warn(f"{len(flagged)} frame(s) without a ground-truth pose were not fused (first: frame {flagged[0]})")
     info = run_info(cfg, recon, elapsed, backend)

@@ -212,6 +212,14 @@ def invert(T: np.ndarray) -> np.ndarray:
     return make_pose(Rt, -(Rt @ T[..., :3, 3:4])[..., 0])
 
 
+def interpolate_pose(A: np.ndarray, B: np.ndarray, s: float) -> np.ndarray:
+    """The rigid transform a share ``s`` in [0, 1] of the way from ``A`` to ``B``: positions linearly,
+    rotations along the geodesic (``R_A exp(s log(R_A^T R_B))``)."""
+    A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
+    R = A[:3, :3] @ so3_exp(s * so3_log(A[:3, :3].T @ B[:3, :3]))
+    return make_pose(R, (1.0 - s) * A[:3, 3] + s * B[:3, 3])
+
+
 def compose(*transforms: np.ndarray) -> np.ndarray:
     """Product ``T1 @ T2 @ ...`` of rigid transforms (batched shapes broadcast)."""
     out = np.asarray(transforms[0], dtype=np.float64)

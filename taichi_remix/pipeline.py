@@ -1,8 +1,11 @@
 """The explicit pipeline (the frontend of a run): track each frame against the moving volume, then fuse it.
 
 The first frame's pose is its ground truth when there is one (so trajectories share a frame), else the
-identity. A frame the tracker flags (too few valid points, fitness above the threshold) is reported and
-not fused; it gets the last good pose and tracking continues from there.
+identity. A frame the tracker flags (too few valid points, e.g. depth missing, or fitness above the
+threshold) is reported and not fused, and tracking is lost until a frame tracks again. Each search starts
+from the last good pose; when that start fits badly (the camera moved on while lost) the tracker first
+searches wide against the coarse grid. Once a frame is tracked, the lost frames' poses are interpolated
+(by timestamp) between the poses on either side of the gap; until then they hold the last good pose.
 
 With ``ground_truth=True`` (``fuse --poses gt``) nothing is tracked: every frame is fused at its
 ground-truth pose, and a frame without one is reported (``ok`` false) and not fused.
@@ -17,7 +20,7 @@ import numpy as np
 
 from .config import Config
 from .fusion import KnownPoseFusion
-from .geometry import invert
+from .geometry import interpolate_pose, invert
 from .io.frame import Frame
 from .tracking.tracker import Tracker
 from .volume.moving import MovingVolume
@@ -81,12 +84,37 @@ class ExplicitPipeline:
             tracked = TrackedFrame(frame.index, frame.timestamp, pose, result.fitness, result.valid_points,
                                    result.ok, 1e3 * (time.perf_counter() - t0), float(result.search_size.max()))
         if tracked.ok:
+            if self.lost_since is not None:
+                self._fill_gap(tracked)
             self.good_poses.append(pose)
             self.moving.follow(pose[:3, 3])
             self.moving.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
             self.fusion.add(frame, pose, self.coarse_correction @ pose)
         self.frames.append(tracked)
         return tracked
+
+    @property
+    def lost_since(self) -> int | None:
+        """Index of the first frame of the current tracking loss (the last frames all flagged), else None."""
+        if self.ground_truth or not self.frames or self.frames[-1].ok:
+            return None
+        k = len(self.frames) - 1
+        while k > 0 and not self.frames[k - 1].ok:
+            k -= 1
+        return self.frames[k].index
+
+    def _fill_gap(self, recovered: TrackedFrame) -> None:
+        """Interpolate the poses of the lost frames before ``recovered`` between their good neighbours."""
+        k = len(self.frames)
+        while k > 0 and not self.frames[k - 1].ok:
+            k -= 1
+        if k == 0:
+            return
+        before = self.frames[k - 1]
+        span = recovered.timestamp - before.timestamp
+        for lost in self.frames[k:]:
+            s = (lost.timestamp - before.timestamp) / span if span > 0 else 0.0
+            lost.pose = interpolate_pose(before.pose, recovered.pose, float(np.clip(s, 0.0, 1.0)))
 
     def _fuse_at_ground_truth(self, frame: Frame) -> TrackedFrame:
         pose = frame.gt_pose
