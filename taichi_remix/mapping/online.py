@@ -95,11 +95,14 @@ class OnlineMap:
         if self.mapper is None:
             if not len(self.keyframes):
                 return None
-            self.field = MixedField.from_config(self.cfg, self.coarse, map_pose[:3, 3],
-                                                network_only=self.network_only)
-            self.mapper = Mapper(self.field, self.keyframes, m, self.cfg.system.seed, threads=self.threads)
-            if self.cfg.ba.mode != "none" and self.field.network is not None:
-                self.ba = BundleAdjuster(self.field, self.keyframes, self.cfg, self.cfg.system.seed, self.threads)
+            with torch.random.fork_rng(devices=[]):  # seeded initial weights, the global generator untouched
+                torch.manual_seed(self.cfg.system.seed)
+                self.field = MixedField.from_config(self.cfg, self.coarse, map_pose[:3, 3],
+                                                    network_only=self.network_only)
+                self.mapper = Mapper(self.field, self.keyframes, m, self.cfg.system.seed, threads=self.threads)
+                if self.cfg.ba.mode != "none" and self.field.network is not None:
+                    self.ba = BundleAdjuster(self.field, self.keyframes, self.cfg, self.cfg.system.seed,
+                                             self.threads)
             return self._map((frame, map_pose), m.warmup_iterations, 0)
         if m.map_every > 0 and frame.index % m.map_every == 0:
             return self._map((frame, map_pose), m.iterations, self.cfg.ba.iterations)
