@@ -48,11 +48,15 @@ def sequence_options(f: Callable[..., Any]) -> Callable[..., Any]:
 
 def open_from_options(path: str, dataset: str | None, intrinsics, depth_scale: float | None, start: int,
                       stride: int, max_frames: int | None, tolerance: float):
-    """Open a sequence with the values of :func:`sequence_options`."""
+    """Open a sequence with the values of :func:`sequence_options` and check its first frames
+    (:func:`~taichi_remix.io.preflight.preflight`), so that bad files fail before any work starts."""
+    from taichi_remix.io.preflight import preflight
     from taichi_remix.io.sequence import open_sequence
 
-    return open_sequence(path, dataset=dataset, intrinsics=intrinsics, depth_scale=depth_scale,
-                         start=start, stride=stride, max_frames=max_frames, tolerance=tolerance)
+    sequence = open_sequence(path, dataset=dataset, intrinsics=intrinsics, depth_scale=depth_scale,
+                             start=start, stride=stride, max_frames=max_frames, tolerance=tolerance)
+    preflight(sequence)
+    return sequence
 
 
 def config_options(f: Callable[..., Any]) -> Callable[..., Any]:

@@ -1,7 +1,7 @@
 """The explicit pipeline (the frontend of a run): track each frame against the moving volume, then fuse it.
 
-The first frame's pose is its ground truth when there is one (so trajectories share a frame), else the
-identity. A frame the tracker flags (too few valid points, e.g. depth missing, or fitness above the
+The first frame with depth starts the map at its ground-truth pose when there is one (so trajectories
+share a frame), else at the identity. A frame the tracker flags (too few valid points, e.g. depth missing, or fitness above the
 threshold) is reported and not fused, and tracking is lost until a frame tracks again. Each search starts
 from the last good pose; when that start fits badly (the camera moved on while lost) the tracker first
 searches wide against the coarse grid. Once a frame is tracked, the lost frames' poses are interpolated
@@ -73,10 +73,13 @@ class ExplicitPipeline:
         t0 = time.perf_counter()
         if self.ground_truth:
             return self._fuse_at_ground_truth(frame)
-        if not self.frames:
+        if self.moving is None:  # no map yet: the first frame with depth starts it
             pose = frame.gt_pose if frame.gt_pose is not None else np.eye(4)
-            self.moving = MovingVolume(self.cfg.moving_volume, pose[:3, 3])
-            tracked = TrackedFrame(frame.index, frame.timestamp, pose, 0.0, int((frame.depth > 0).sum()), True, 0.0)
+            valid = int((frame.depth > 0).sum())
+            if valid:
+                self.moving = MovingVolume(self.cfg.moving_volume, pose[:3, 3])
+            tracked = TrackedFrame(frame.index, frame.timestamp, pose, 0.0 if valid else np.inf, valid, valid > 0,
+                                   0.0)
         else:
             init = self._initial_pose()
             result = self.tracker.track(frame, self.moving, init, coarse=self.fusion.coarse.volume)

@@ -12,19 +12,28 @@ Threads and Taichi: Taichi 1.7.4 is not thread-safe and holds the GIL while a ke
 Taichi call runs under :data:`~taichi_remix.backend.TAICHI_LOCK` (the frontend holds it for a whole
 frame; the worker for each coarse-grid query and re-fusion). The two threads overlap where torch
 computes without the GIL; :attr:`Reconstruction.overlap` measures how much.
+
+Checkpoints: :meth:`Reconstruction.checkpoint` pickles the whole run at a frame boundary (volumes as their
+blocks, networks, optimisers, keyframes, random generators, poses, the next frame's index) once the
+worker has caught up; :meth:`Reconstruction.restore` rebuilds it in a new process, and the run continues
+from :attr:`Reconstruction.next_frame` as if it had never stopped (bitwise, when deterministic).
 """
 
 import contextlib
+import os
 import queue
 import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+import torch
 
 from .backend import TAICHI_LOCK
 from .config import Config
+from .io.atomic import atomic_path
 from .io.frame import Frame
 from .pipeline import ExplicitPipeline, TrackedFrame
 
@@ -91,18 +100,78 @@ class Reconstruction:
                 losses = self.backend.on_frame(frame, tracked.pose, map_pose)
         return Progress(tracked, frame, losses)
 
-    def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None) -> None:
-        """Process every frame (calling ``progress`` after each), then :meth:`finish`. On an error the
-        worker is stopped without the final mapping pass and the error propagates."""
+    def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None,
+            checkpoint: str | os.PathLike | None = None, should_stop: Callable[[], bool] | None = None) -> bool:
+        """Process every frame (calling ``progress`` after each), then :meth:`finish`.
+
+        Args:
+            checkpoint: write :meth:`checkpoint` there every ``system.checkpoint_every`` keyframes
+                (``checkpoint_every * mapping.keyframe_every`` frames), and when stopped early.
+            should_stop: asked after each frame; True stops the run there (after a checkpoint), without
+                the final mapping pass.
+
+        Returns:
+            False when ``should_stop`` stopped the run, else True. On an error the worker is stopped
+            without the final mapping pass and the error propagates.
+        """
+        every = self.cfg.system.checkpoint_every * self.cfg.mapping.keyframe_every if checkpoint else 0
         try:
             for frame in frames:
                 report = self.process(frame)
                 if progress is not None:
                     progress(report)
+                if should_stop is not None and should_stop():
+                    if checkpoint is not None:
+                        self.checkpoint(checkpoint)
+                    self.stop()
+                    return False
+                if every > 0 and self.next_frame % every == 0:
+                    self.checkpoint(checkpoint)
         except BaseException:
             self.stop()
             raise
         self.finish()
+        return True
+
+    @property
+    def next_frame(self) -> int:
+        """Index of the first frame not processed yet (where a restored run continues)."""
+        return len(self.frontend.frames)
+
+    def checkpoint(self, path: str | os.PathLike) -> Path:
+        """Write the whole run state to ``path`` atomically (after the worker has caught up)."""
+        if self._worker is not None:
+            self._worker.drain()
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        with TAICHI_LOCK, atomic_path(path) as tmp:
+            torch.save({"version": CHECKPOINT_VERSION, "reconstruction": self}, tmp)
+        return Path(path)
+
+    @classmethod
+    def restore(cls, path: str | os.PathLike) -> "Reconstruction":
+        """The run saved by :meth:`checkpoint` (Taichi must be initialised; the volumes are rebuilt).
+
+        Raises:
+            ValueError: not a checkpoint of this version.
+        """
+        with TAICHI_LOCK:
+            state = torch.load(path, weights_only=False)
+        if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"not a taichi-remix checkpoint of version {CHECKPOINT_VERSION}")
+        return state["reconstruction"]
+
+    def __getstate__(self) -> dict:
+        state = dict(vars(self))
+        state["_worker"] = None
+        state["_t0"] = None
+        state["_elapsed"] = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        elapsed = state.pop("_elapsed")
+        vars(self).update(state)
+        if elapsed:
+            self._t0 = time.perf_counter() - elapsed  # wall time counts the earlier sessions too
 
     def stop(self) -> None:
         """Stop the worker after the frames it holds, without raising its failure or mapping further."""
@@ -150,6 +219,9 @@ class Reconstruction:
         if shorter <= 0:
             return float("nan")
         return float(np.clip((self.frontend_s + self.backend.busy_s - self.wall_s) / shorter, 0.0, 1.0))
+
+
+CHECKPOINT_VERSION = 1
 
 
 class _Worker:
@@ -200,6 +272,12 @@ class _Worker:
         self._raise()
         losses, self.last = self.last, None
         return losses
+
+    def drain(self) -> None:
+        """Wait until the worker has finished every submitted frame (re-raising its failure)."""
+        with self.cond:
+            self.cond.wait_for(lambda: not self.pending or self.error is not None)
+        self._raise()
 
     def close(self) -> None:
         """Drain the queue and stop the thread."""

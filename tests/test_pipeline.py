@@ -17,7 +17,7 @@ pytestmark = pytest.mark.forked
 def test_tracked_run_writes_the_trajectory_and_stays_on_ground_truth(tmp_path, taichi_backend):
     seq = generate(tmp_path / "seq", frames=25, width=160, height=120)
     run = tmp_path / "run"
-    result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--out", str(run), "--residual", "off",
+    result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--out", str(run), "--residual", "off", "--no-eval",
                                       *SMALL_SEARCH],
                                 catch_exceptions=False)
     assert result.exit_code == 0, result.output + result.stderr

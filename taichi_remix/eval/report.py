@@ -88,7 +88,8 @@ def _trajectory_metrics(run: Path, sequence: Sequence, options: EvalOptions) -> 
             a = ate(est_t, est_T, gt_t, gt_T, with_scale=options.align_scale)
             r = rpe(est_t, est_T, gt_t, gt_T, alignment=a.alignment)
         except ValueError as e:
-            raise UserError(f"cannot compare with the ground truth: {e}", path=run / name) from None
+            notice(f"{run / name}: no trajectory metrics ({e})")
+            continue
         out[name] = {"ate": {"rmse_m": a.rmse, "mean_m": a.mean, "median_m": a.median, "std_m": a.std,
                              "min_m": a.min, "max_m": a.max, "matched": a.matched},
                      "rpe": {"translation_rmse_m": r.translation_rmse, "translation_mean_m": r.translation_mean,
@@ -195,15 +196,16 @@ def evaluate_run(run: Path, sequence: Sequence, gt_mesh: Path | None = None,
     if not (run / TRAJECTORIES[0]).is_file():
         raise UserError("no traj.txt: not a finished run folder", path=run)
     (run / "views").mkdir(exist_ok=True)
-    if sequence.has_ground_truth:
-        metrics["trajectory"] = _trajectory_metrics(run, sequence, options)
+    if not sequence.has_ground_truth:
+        notice(f"{sequence.path}: no ground-truth poses, so the evaluation has no trajectory or mesh metrics")
     else:
-        notice(f"{sequence.path}: no ground-truth poses, so no trajectory metrics")
+        metrics["trajectory"] = _trajectory_metrics(run, sequence, options)
     estimate = _estimate_per_frame(sequence, run / TRAJECTORIES[0])
     if gt_mesh is not None and sequence.has_ground_truth:
         metrics["mesh"] = _mesh_metrics(run, sequence, estimate, gt_mesh, options)
-    else:
-        notice("no ground-truth mesh (--gt-mesh, or gt_mesh.ply in the sequence) and poses, so no mesh metrics")
+    elif sequence.has_ground_truth:
+        notice(f"{sequence.path}: no ground-truth mesh (--gt-mesh, or gt_mesh.ply in the sequence), so no mesh "
+               "metrics")
     metrics["rendering"] = _rendering_metrics(run, sequence, estimate, options)
     metrics["run"] = run_info if run_info is not None else previous.get("run")
     write_text_atomic(path, json.dumps(_finite(metrics), indent=2) + "\n")

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence as _SequenceABC
+from collections.abc import Iterator
+from collections.abc import Sequence as _SequenceABC
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +61,10 @@ class Sequence(_SequenceABC):
         invalid_depth: an integer depth value meaning "missing" (65535 in 7-Scenes), or None.
         resize_color: resize colour images to the depth size (ScanNet exports them larger); a notice
             is printed once. Everywhere else a size mismatch is an error.
+
+    A frame without any valid depth pixel loads like any other; the first one gets a one-line warning
+    naming its file. Once every frame has been loaded and found so, loading the last of them raises
+    :class:`UserError` instead: nothing in the sequence can be reconstructed.
     """
 
     def __init__(self, path: Path, layout: str, records: list[FrameRecord], intrinsics: Intrinsics,
@@ -72,6 +77,7 @@ class Sequence(_SequenceABC):
         self.invalid_depth = invalid_depth
         self.resize_color = resize_color
         self._warned: set[str] = set()
+        self._empty: set[int] = set()  # indices of the loaded frames without valid depth
 
     def __len__(self) -> int:
         return len(self.records)
@@ -129,4 +135,11 @@ class Sequence(_SequenceABC):
             self._warn_once("resize", f"colour {rgb.shape[1]}x{rgb.shape[0]} resized to the depth size "
                             f"{depth.shape[1]}x{depth.shape[0]} ({self.layout} exports them apart)")
             rgb = cv2.resize(rgb, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_AREA)
+        if not depth.any():
+            self._empty.add(index)
+            if len(self._empty) == len(self):
+                raise UserError(f"none of the {len(self)} depth images has a valid pixel (all 0 or invalid): "
+                                "nothing to reconstruct", path=self.path)
+            self._warn_once("empty", f"{record.depth_path}: no valid depth (every pixel 0 or invalid), the "
+                            "frame cannot be tracked or fused (further such frames not reported)")
         return Frame(index, record.timestamp, rgb, depth, intr, record.gt_pose)

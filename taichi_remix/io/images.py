@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -13,10 +14,25 @@ from ..errors import UserError
 def _imread(path: Path, flags: int) -> np.ndarray:
     if not path.is_file():
         raise UserError("image file not found", path=path)
+    if _truncated_jpeg(path):
+        raise UserError("truncated JPEG (the file stops before its end-of-image marker)", path=path)
     image = cv2.imread(str(path), flags)
     if image is None:
         raise UserError("not a readable image (corrupt or unsupported format)", path=path)
     return image
+
+
+def _truncated_jpeg(path: Path) -> bool:
+    """Whether ``path`` is a JPEG that stops before its end-of-image marker (an interrupted copy).
+
+    libjpeg decodes such a file with a grey lower part and only a message on stderr, so it is caught here;
+    trailing zero padding after the marker is allowed.
+    """
+    with open(path, "rb") as f:
+        if f.read(2) != b"\xff\xd8":
+            return False
+        f.seek(max(2, f.seek(0, os.SEEK_END) - 64))
+        return not f.read().rstrip(b"\0").endswith(b"\xff\xd9")
 
 
 def read_color(path: str | Path) -> np.ndarray:

@@ -1,21 +1,16 @@
-"""A human-readable summary of a sequence, and the sanity checks worth making on its first frames."""
+"""A human-readable summary of a sequence (``taichi-remix info``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..errors import warn
 from .frame import Sequence
-
-# A median depth outside this range (metres) almost always means the wrong --depth-scale.
-PLAUSIBLE_MEDIAN_DEPTH = (0.05, 20.0)
 
 
 def describe(seq: Sequence, probe_frames: int = 3) -> list[tuple[str, str]]:
     """(label, value) rows: layout, frame count, resolution, intrinsics, depth range, ground truth.
 
-    Reads the first ``probe_frames`` frames for the depth range and warns (one line) when their median
-    depth suggests a wrong depth scale.
+    Reads the first ``probe_frames`` frames for the depth range.
     """
     intr = seq.intrinsics
     rows = [("sequence", str(seq.path)), ("layout", seq.layout), ("frames", str(len(seq))),
@@ -31,12 +26,8 @@ def describe(seq: Sequence, probe_frames: int = 3) -> list[tuple[str, str]]:
     n_pixels = sum(d.size for d in depths)
     if valid.size:
         median = float(np.median(valid))
-        rows.append(("depth", f"{valid.min():.3f} .. {valid.max():.3f} m, median {median:.3f} m, "
-                              f"{100 * valid.size / n_pixels:.1f}% valid (first {n_probe} frames)"))
-        lo, hi = PLAUSIBLE_MEDIAN_DEPTH
-        if not lo <= median <= hi:
-            warn(f"{seq.path}: median depth {median:.3g} m is implausible; is the depth scale "
-                 f"({seq.depth_scale:g} per metre) right? Set it with --depth-scale")
+        rows.append(("depth", (f"{valid.min():.3f} .. {valid.max():.3f} m, median {median:.3f} m, "
+                               f"{100 * valid.size / n_pixels:.1f}% valid (first {n_probe} frames)")))
     else:
         rows.append(("depth", f"no valid depth in the first {n_probe} frames"))
     n_gt = sum(r.gt_pose is not None for r in seq.records)

@@ -68,10 +68,6 @@ class OnlineMap:
         self.history: list[tuple[str, float, dict[str, float]]] = []
         """(``map`` or ``ba``, milliseconds, loss terms) of every step."""
         self.refused = 0
-        self.checkpoint_path: Path | None = None
-        """Where :meth:`save` writes after a mapping call once ``system.checkpoint_every`` keyframes
-        arrived since the last save (None: only when the caller saves)."""
-        self._saved_at = 0
         self.busy_s = 0.0
         """Seconds spent in :meth:`on_frame`."""
 
@@ -119,10 +115,6 @@ class OnlineMap:
                 if terms:
                     self.history.append(("ba", self.ba.step_ms[-1], terms))
             self.apply_corrections()
-        every = self.cfg.system.checkpoint_every
-        if self.checkpoint_path is not None and every > 0 and len(self.keyframes) - self._saved_at >= every:
-            self.save(self.checkpoint_path)
-            self._saved_at = len(self.keyframes)
         return last
 
     def finish(self) -> dict[str, float] | None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +17,7 @@ from ..io.trajectory import write_tum
 from .groundtruth import SurfacePoints, scene_mesh
 from .layouts import SCENES
 from .noise import in_range, kinect
-from .raycast import Renderer
+from .raycast import Render, Renderer
 from .scene import Scene
 from .trajectory import MIN_CLEARANCE, camera_path
 
@@ -79,6 +79,27 @@ def _check_args(out: Path, scene: str, frames: int, width: int, height: int, noi
         raise UserError("output folder exists and is not empty", path=out)
 
 
+def sensor_views(world: Scene, poses: np.ndarray, intr: Intrinsics, noise: str,
+                 noise_rng: np.random.Generator) -> Iterator[tuple[Render, np.ndarray, np.ndarray, np.ndarray]]:
+    """Render ``world`` at each pose as the sensor would see it.
+
+    Yields:
+        (the exact render, exact depth [H, W] within the sensor's range (0 elsewhere), the sensor's
+        depth [H, W] metres, its colour [H, W, 3] in [0, 1]); with ``noise="kinect"`` the sensor's depth
+        and colour carry Kinect-like noise, quantisation and dropouts.
+    """
+    renderer = Renderer(world, intr)
+    for pose in poses:
+        view = renderer.render(pose)
+        exact = np.where(view.depth < _MAX_DEPTH, view.depth, 0.0)
+        if noise == "kinect":
+            depth, rgb = kinect(exact, view.rgb, noise_rng)
+            exact = np.where(in_range(exact), exact, 0.0)
+        else:
+            depth, rgb = exact, view.rgb
+        yield view, exact, depth, rgb
+
+
 def _file_list(kind: str, title: str, stamps: list[str]) -> str:
     lines = [f"# {kind} images", f"# file: '{title}'", "# timestamp filename"]
     return "\n".join(lines + [f"{ts} {kind}/{ts}.png" for ts in stamps]) + "\n"
@@ -116,19 +137,12 @@ def generate(out: Path, scene: str = "room", frames: int = 100, width: int = 320
         raise RuntimeError(f"synthetic path of '{scene}' seed {seed} passes {clearance:.3f} m from a surface")
 
     intr = intrinsics(width, height)
-    renderer = Renderer(world, intr)
     surface = SurfacePoints(*world.bounds())
     (out / "rgb").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(exist_ok=True)
     stamps = [timestamp(i) for i in range(frames)]
-    for i, (pose, ts) in enumerate(zip(poses, stamps)):
-        view = renderer.render(pose)
-        exact = np.where(view.depth < _MAX_DEPTH, view.depth, 0.0)
-        if noise == "kinect":
-            depth, rgb = kinect(exact, view.rgb, noise_rng)
-            exact = np.where(in_range(exact), exact, 0.0)
-        else:
-            depth, rgb = exact, view.rgb
+    views = sensor_views(world, poses, intr, noise, noise_rng)
+    for i, (ts, pose, (view, exact, depth, rgb)) in enumerate(zip(stamps, poses, views)):
         write_color(out / "rgb" / f"{ts}.png", np.round(rgb * 255.0).astype(np.uint8))
         write_depth_png(out / "depth" / f"{ts}.png", depth, DEPTH_SCALE)
         seen = exact > 0

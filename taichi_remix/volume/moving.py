@@ -26,6 +26,7 @@ class MovingVolume(SparseVolume):
     def __init__(self, cfg: MovingVolumeConfig, anchor: np.ndarray):
         super().__init__(cfg.voxel_size, cfg.trunc_voxels * cfg.voxel_size, cfg.max_weight,
                          extent=cfg.size, with_color=False)
+        self.cfg = cfg
         self.recentre_distance = cfg.recentre_distance
         self.size = np.asarray(cfg.size, dtype=np.float64)
         self.anchor = np.asarray(anchor, dtype=np.float64).copy()
@@ -33,6 +34,16 @@ class MovingVolume(SparseVolume):
         self.set_window_lo(self._lo_for(self.anchor))
         self._leaving = ti.Vector.field(3, ti.i32, shape=min(self.ring_blocks**3, MAX_TOUCHED_BLOCKS))
         self._n_leaving = ti.field(ti.i32, shape=())
+
+    def _init_args(self) -> tuple:
+        return (self.cfg, self.anchor)
+
+    def __getstate__(self) -> dict:
+        return {**super().__getstate__(), "moves": self.moves}
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)  # the window is the saved one, the anchor restored by the constructor
+        self.moves = state["moves"]
 
     def _lo_for(self, anchor: np.ndarray) -> tuple[int, int, int]:
         lo = np.floor((anchor - self.size / 2) / self.block_size).astype(int)

@@ -37,6 +37,8 @@ class BlockData:
     """[B, 8, 8, 8] float32 (0 = unobserved)."""
     color: np.ndarray | None
     """[B, 8, 8, 8, 3] float32 in [0, 1], or None for a geometry-only volume."""
+    color_weight: np.ndarray | None = None
+    """[B, 8, 8, 8] float32 weights of the colour average (raw exports of a colour volume only)."""
 
 
 @dataclass(frozen=True)
@@ -71,7 +73,8 @@ class SparseVolume:
         self.trunc = float(trunc)
         self.max_weight = float(max_weight)
         self.block_size = self.voxel_size * BLOCK
-        extent = extent or (1000.0, 1000.0, 1000.0)
+        extent = tuple(extent or (1000.0, 1000.0, 1000.0))
+        self._extent = extent
         window = [math.ceil(e / self.block_size) + 1 for e in extent]
         self.ring_blocks = ring_size_for(max(window))
         self.fields = allocate_fields(self.ring_blocks, with_color)
@@ -271,19 +274,38 @@ class SparseVolume:
 
     @ti.kernel
     def _copy_blocks(self, coords: ti.types.ndarray(), tsdf: ti.types.ndarray(), weight: ti.types.ndarray(),
-                     color: ti.types.ndarray()):
+                     color: ti.types.ndarray(), color_weight: ti.types.ndarray(), raw: ti.i32):
         for k, i, j, l in ti.ndrange(coords.shape[0], BLOCK, BLOCK, BLOCK):
             voxel = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]]) * BLOCK + ti.Vector([i, j, l])
             s = self.slot(voxel)
             w = self.fields.weight[s]
-            tsdf[k, i, j, l] = self.fields.tsdf[s] if w > 0 else 1.0  # unobserved reads as free space
+            tsdf[k, i, j, l] = self.fields.tsdf[s] if w > 0 or raw else 1.0  # unobserved reads as free space
             weight[k, i, j, l] = w
             if ti.static(self.with_color):
                 for a in ti.static(range(3)):
                     color[k, i, j, l, a] = self.fields.color[s][a]
+                color_weight[k, i, j, l] = self.fields.color_weight[s]
 
-    def export_blocks(self) -> BlockData:
-        """Copy every allocated block to numpy, sorted by world block coordinate."""
+    @ti.kernel
+    def _write_blocks(self, coords: ti.types.ndarray(), tsdf: ti.types.ndarray(), weight: ti.types.ndarray(),
+                      color: ti.types.ndarray(), color_weight: ti.types.ndarray()):
+        for k, i, j, l in ti.ndrange(coords.shape[0], BLOCK, BLOCK, BLOCK):
+            voxel = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]]) * BLOCK + ti.Vector([i, j, l])
+            s = self.slot(voxel)  # writing allocates the block
+            self.fields.tsdf[s] = tsdf[k, i, j, l]
+            self.fields.weight[s] = weight[k, i, j, l]
+            if ti.static(self.with_color):
+                for a in ti.static(range(3)):
+                    self.fields.color[s][a] = color[k, i, j, l, a]
+                self.fields.color_weight[s] = color_weight[k, i, j, l]
+
+    def export_blocks(self, raw: bool = False) -> BlockData:
+        """Copy every allocated block to numpy, sorted by world block coordinate.
+
+        Args:
+            raw: copy the stored values exactly, colour weights included (for checkpoints); otherwise
+                unobserved voxels read as free space (TSDF 1).
+        """
         n = int(self._count_blocks())
         coords = np.zeros((n, 3), np.int32)
         if n:
@@ -291,10 +313,35 @@ class SparseVolume:
         coords = coords[np.lexsort(coords.T[::-1])]
         tsdf = np.zeros((n, BLOCK, BLOCK, BLOCK), np.float32)
         weight = np.zeros_like(tsdf)
-        color = np.zeros((n if self.with_color else 1, BLOCK, BLOCK, BLOCK, 3), np.float32)
+        shape = (n if self.with_color else 1, BLOCK, BLOCK, BLOCK)
+        color, color_weight = np.zeros((*shape, 3), np.float32), np.zeros(shape, np.float32)
         if n:
-            self._copy_blocks(coords, tsdf, weight, color)
-        return BlockData(coords, tsdf, weight, color if self.with_color else None)
+            self._copy_blocks(coords, tsdf, weight, color, color_weight, int(raw))
+        return BlockData(coords, tsdf, weight, color if self.with_color else None,
+                         color_weight if self.with_color and raw else None)
+
+    # ----- checkpoints ------------------------------------------------------------------------------
+    def _init_args(self) -> tuple:
+        """The constructor arguments that rebuild this volume (empty)."""
+        return (self.voxel_size, self.trunc, self.max_weight, self._extent, self.with_color)
+
+    def __getstate__(self) -> dict:
+        """A volume pickles as its constructor arguments, window, frame counter and raw blocks (the
+        caller holds :data:`~taichi_remix.backend.TAICHI_LOCK` when other threads use Taichi)."""
+        return {"init": self._init_args(), "window_lo": self.window_lo, "frame_id": self._frame_id,
+                "blocks": self.export_blocks(raw=True)}
+
+    def __setstate__(self, state: dict) -> None:
+        """Rebuild the fields (Taichi must be initialised) and write the blocks back."""
+        self.__init__(*state["init"])
+        self.set_window_lo(state["window_lo"])
+        self._frame_id = state["frame_id"]
+        b = state["blocks"]
+        if len(b.coords):
+            dummy = np.zeros((1, BLOCK, BLOCK, BLOCK), np.float32)
+            color = b.color if b.color is not None else np.zeros((1, BLOCK, BLOCK, BLOCK, 3), np.float32)
+            self._write_blocks(b.coords, b.tsdf, b.weight, color, b.color_weight if b.color_weight is not None
+                               else dummy)
 
     def clear(self) -> None:
         """Free every block."""

@@ -1,0 +1,75 @@
+"""Resume: a deterministic run killed with SIGKILL mid-sequence and resumed from its last checkpoint ends
+exactly where the uninterrupted run does (trajectory within 1e-6 m, identical meshes)."""
+
+import os
+import re
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from small_runs import SMALL_MAPPING, SMALL_SEARCH
+
+from taichi_remix.io.trajectory import read_tum
+from taichi_remix.synth import generate
+
+FRAMES = 15
+DETERMINISTIC = ["--set", "system.deterministic=true", "--set", "system.checkpoint_every=1"]  # every 5 frames
+
+
+def command(*args) -> list[str]:
+    exe = shutil.which("taichi-remix", path=str(Path(sys.executable).parent))
+    assert exe, "console script taichi-remix is not installed beside this Python"
+    return [exe, "--arch", "cpu", "fuse", *map(str, args), "--no-eval"]
+
+
+def run_until(args: list[str], frames: int, timeout: float = 600) -> subprocess.Popen:
+    """Start ``args`` and return once its progress bar on stderr counts ``frames`` frames done."""
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seen, deadline = b"", time.monotonic() + timeout
+    while max(map(int, re.findall(rb" (\d+)/%d " % FRAMES, seen)), default=0) < frames:
+        ready, _, _ = select.select([proc.stderr], [], [], max(0.0, deadline - time.monotonic()))
+        chunk = os.read(proc.stderr.fileno(), 4096) if ready else b""
+        if not chunk:
+            proc.kill()
+            pytest.fail(f"never {frames} frames: {seen.decode(errors='replace')}")
+        seen += chunk
+    return proc
+
+
+def test_sigkilled_run_resumes_to_the_uninterrupted_result(tmp_path):
+    seq = generate(tmp_path / "seq", frames=FRAMES, width=96, height=72, noise="kinect")
+    settings = [*DETERMINISTIC, *SMALL_MAPPING, *SMALL_SEARCH]
+    reference, killed = tmp_path / "reference", tmp_path / "killed"
+    done = subprocess.run(command(seq, "--out", reference, *settings), check=False, capture_output=True, timeout=600)
+    assert done.returncode == 0, done.stderr.decode(errors="replace")
+
+    proc = run_until(command(seq, "--out", killed, *settings), 11)  # after the checkpoint at frame 10
+    proc.send_signal(signal.SIGKILL)  # no handler, no cleanup: the checkpoint is all there is
+    proc.wait(timeout=60)
+    assert (killed / "checkpoint" / "state.pt").is_file() and not (killed / "traj.txt").exists()
+    assert not [p for p in killed.rglob(".*")]  # no half-written file under its final name or a temporary
+
+    resumed = subprocess.run(command("--resume", killed), check=False, capture_output=True, timeout=600)
+    output = (resumed.stdout + resumed.stderr).decode(errors="replace")
+    assert resumed.returncode == 0, output
+    assert f"resuming {killed} at frame 10 of {FRAMES}" in output
+
+    for name in ("traj.txt", "traj_frontend.txt"):
+        (t_ref, ref), (t_res, res) = read_tum(reference / name), read_tum(killed / name)
+        np.testing.assert_array_equal(t_res, t_ref)
+        assert np.abs(res[:, :3, 3] - ref[:, :3, 3]).max() <= 1e-6, name
+        assert np.abs(res[:, :3, :3] - ref[:, :3, :3]).max() <= 1e-6, name
+    for name in ("mesh.ply", "mesh_coarse.ply"):
+        a, b = (trimesh.load(d / name, process=False) for d in (reference, killed))
+        assert len(a.faces) > 100, name
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+        np.testing.assert_array_equal(a.faces, b.faces)
+        np.testing.assert_array_equal(a.visual.vertex_colors, b.visual.vertex_colors)
+    assert (killed / "mapping.csv").read_text().count("\n") == (reference / "mapping.csv").read_text().count("\n")
