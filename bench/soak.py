@@ -35,7 +35,7 @@ def vm_rss_mib() -> float:
 def frames(args):
     """The synthetic room's frames along its loop, rendered as they are consumed."""
     from taichi_remix.io.frame import Frame
-    from taichi_remix.synth.generate import FPS, intrinsics, sequence_rngs, sensor_views
+    from taichi_remix.synth.generate import FPS, intrinsics, sensor_views, sequence_rngs
     from taichi_remix.synth.layouts import SCENES
     from taichi_remix.synth.trajectory import camera_path
 

@@ -263,8 +263,11 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
                    f"BA ({run.cfg.ba.mode}): {mapping.steps('ba')} steps, median "
                    f"{mapping.ms_per_step('ba'):.0f} ms/step, {mapping.refused} keyframe re-fusions"
                    + (f"; worker overlap {100 * recon.overlap:.0f} %" if recon.threaded else ""))
-    else:
+    elif fusion.fine is not None:
         fine = extract_mesh(fusion.fine)
+    else:
+        warn("the mixed field never started (no keyframe was mapped): mesh.ply is the coarse grid's mesh")
+        fine = extract_mesh(fusion.coarse.volume)
     write_ply(folder / "mesh.ply", fine.vertices, fine.faces, fine.colors)
     coarse = extract_mesh(fusion.coarse.volume)
     write_ply(folder / "mesh_coarse.ply", coarse.vertices, coarse.faces, coarse.colors)

@@ -1,8 +1,9 @@
 """Fusing frames at known poses into a fine TSDF volume and the coarse grid.
 
 The fine mesh comes from a static :class:`~taichi_remix.volume.sparse.SparseVolume` at the moving
-volume's resolution covering the whole sequence (the explicit result a TSDF-fusion user expects); the
-coarse mesh from the global coarse grid, which fuses every keyframe (``mapping.keyframe_every``) at
+volume's resolution covering the whole sequence (the explicit result a TSDF-fusion user expects; runs
+with the residual mesh the mixed field instead and leave it out: its memory grows with the scene at
+1 cm); the coarse mesh from the global coarse grid, which fuses every keyframe (``mapping.keyframe_every``) at
 reduced resolution so that bundle adjustment can later re-fuse them.
 """
 
@@ -34,23 +35,25 @@ class FrameTiming:
 class KnownPoseFusion:
     """The volumes of a run fused at given poses, and what it cost."""
 
-    fine: SparseVolume
+    fine: SparseVolume | None
+    """The fine fusion volume, or None when the run does not keep one."""
     coarse: CoarseGrid
     keyframe_every: int
     timings: list[FrameTiming] = field(default_factory=list)
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "KnownPoseFusion":
+    def from_config(cls, cfg: Config, fine: bool = True) -> "KnownPoseFusion":
         mv = cfg.moving_volume
-        fine = SparseVolume(mv.voxel_size, mv.trunc_voxels * mv.voxel_size, mv.max_weight,
-                            extent=(FINE_EXTENT,) * 3, with_color=True)
-        return cls(fine, CoarseGrid(cfg.coarse), cfg.mapping.keyframe_every)
+        volume = SparseVolume(mv.voxel_size, mv.trunc_voxels * mv.voxel_size, mv.max_weight,
+                              extent=(FINE_EXTENT,) * 3, with_color=True) if fine else None
+        return cls(volume, CoarseGrid(cfg.coarse), cfg.mapping.keyframe_every)
 
     def add(self, frame: Frame, pose: np.ndarray, coarse_pose: np.ndarray | None = None) -> None:
         """Fuse ``frame`` at camera-to-world ``pose`` (into the coarse grid too when it is a keyframe, at
         ``coarse_pose`` when given: the pose carried by bundle adjustment's latest correction)."""
         t0 = time.perf_counter()
-        self.fine.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
+        if self.fine is not None:
+            self.fine.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
         t1 = time.perf_counter()
         if frame.index % self.keyframe_every == 0:
             self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics,

@@ -59,8 +59,9 @@ class ExplicitPipeline:
     correction, set by the backend; the fine and moving volumes keep the frontend pose)."""
 
     @classmethod
-    def from_config(cls, cfg: Config, ground_truth: bool = False) -> "ExplicitPipeline":
-        return cls(cfg, KnownPoseFusion.from_config(cfg), Tracker(cfg.tracking), ground_truth=ground_truth)
+    def from_config(cls, cfg: Config, ground_truth: bool = False, fine: bool = True) -> "ExplicitPipeline":
+        """The pipeline of ``cfg``; ``fine``: keep the fine fusion volume (the explicit mesh)."""
+        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), Tracker(cfg.tracking), ground_truth=ground_truth)
 
     def _initial_pose(self) -> np.ndarray:
         last = self.good_poses[-1]

@@ -62,8 +62,8 @@ class Reconstruction:
     def __init__(self, cfg: Config, ground_truth: bool = False, residual: bool | None = None,
                  threaded: bool | None = None):
         self.cfg = cfg
-        self.frontend = ExplicitPipeline.from_config(cfg, ground_truth=ground_truth)
         self.residual = cfg.residual.enabled if residual is None else bool(residual)
+        self.frontend = ExplicitPipeline.from_config(cfg, ground_truth=ground_truth, fine=not self.residual)
         self.threaded = (not cfg.system.deterministic) if threaded is None else bool(threaded)
         self.backend = None
         if self.residual:
