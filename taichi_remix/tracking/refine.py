@@ -59,7 +59,7 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
             break
         g, r = grad[use], tsdf[use]
         J = np.concatenate([g, np.cross(rotated[use], g)], axis=1)  # d tsdf / d (delta, omega)
-        w = np.where(np.abs(r) < huber, 1.0, huber / np.abs(r))
+        w = huber / np.maximum(np.abs(r), huber)  # Huber weights: 1 inside the threshold
         H = J.T @ (w[:, None] * J)
         H[np.diag_indices(6)] *= 1.0 + damping
         step = -np.linalg.solve(H, J.T @ (w * r))
