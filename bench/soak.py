@@ -113,7 +113,8 @@ def plot(results: list[dict], warmup: int, png: Path) -> None:
     mem.set_ylabel("resident memory (MiB)")
     mem.set_title("RSS over the run (dashed: end of warm-up)")
     blocks.set_ylabel("allocated 8^3 blocks")
-    blocks.set_title("volume blocks")
+    blocks.set_yscale("log")
+    blocks.set_title("volume blocks (log scale)")
     fig.tight_layout()
     fig.savefig(png, dpi=110)
 
@@ -133,13 +134,18 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=1000, help="frames before the growth is measured")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--png", type=Path, default=Path("soak.png"))
-    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None, help="also write the samples here")
+    ap.add_argument("--from-json", type=Path, default=None, help="report and plot samples written by --json")
     args = ap.parse_args()
 
-    results = []
-    for path in args.paths:  # one fresh process each: its own RSS, its own Taichi runtime
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            results.append(pool.submit(soak, path, args).result())
+    if args.from_json:
+        results = json.loads(args.from_json.read_text())
+        args.frames = results[0]["samples"][-1]["frame"]
+    else:
+        results = []
+        for path in args.paths:  # one fresh process each: its own RSS, its own Taichi runtime
+            with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+                results.append(pool.submit(soak, path, args).result())
     print(f"{args.frames} frames of {args.width}x{args.height} ({args.scene}, noise {args.noise}); growth after "
           f"frame {args.warmup}")
     print(f"{'path':<10}{'RSS warm':>10}{'RSS end':>10}{'MiB/1000f':>11}{'coarse blk':>12}{'blk/1000f':>11}"

@@ -42,18 +42,25 @@ class MeshMetrics:
     """Distance threshold of precision, recall and F1."""
 
 
+def oriented_samples(geometry: trimesh.Trimesh | trimesh.PointCloud | np.ndarray, spacing: float,
+                     seed: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points on a surface about ``spacing`` apart with their unit normals: area-uniform samples of a mesh
+    (the normals of the faces they lie on), or the cloud itself (no normals)."""
+    if isinstance(geometry, trimesh.Trimesh):
+        if len(geometry.faces) == 0:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        count = max(int(np.ceil(geometry.area / spacing**2)), 1)
+        points, faces = trimesh.sample.sample_surface(geometry, count, seed=seed)
+        return np.asarray(points), np.asarray(geometry.face_normals)[faces]
+    if isinstance(geometry, trimesh.PointCloud):
+        return np.asarray(geometry.vertices), None
+    return np.asarray(geometry, dtype=np.float64), None
+
+
 def surface_samples(geometry: trimesh.Trimesh | trimesh.PointCloud | np.ndarray, spacing: float,
                     seed: int = 0) -> np.ndarray:
     """Points on a surface about ``spacing`` apart: area-uniform samples of a mesh, or the cloud itself."""
-    if isinstance(geometry, trimesh.Trimesh):
-        if len(geometry.faces) == 0:
-            return np.zeros((0, 3))
-        count = max(int(np.ceil(geometry.area / spacing**2)), 1)
-        points, _ = trimesh.sample.sample_surface(geometry, count, seed=seed)
-        return np.asarray(points)
-    if isinstance(geometry, trimesh.PointCloud):
-        return np.asarray(geometry.vertices)
-    return np.asarray(geometry, dtype=np.float64)
+    return oriented_samples(geometry, spacing, seed)[0]
 
 
 def mesh_metrics(reconstruction: np.ndarray, truth: np.ndarray, threshold: float = 0.05) -> MeshMetrics:
@@ -70,12 +77,25 @@ def mesh_metrics(reconstruction: np.ndarray, truth: np.ndarray, threshold: float
 
 
 @dataclass(frozen=True)
+class Samples:
+    """Surface samples, with unit normals when the surface is a mesh."""
+
+    points: np.ndarray
+    normals: np.ndarray | None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@dataclass(frozen=True)
 class SurfaceComparison:
     """:func:`compare_surfaces`' result."""
 
     metrics: MeshMetrics
     vertex_error: np.ndarray
-    """[V] distance of each reconstruction vertex to the culled ground truth (nan: culled, or a cloud)."""
+    """[V] distance of each reconstruction vertex to the culled ground truth (nan: culled, or a cloud):
+    to the tangent plane of the nearest ground-truth sample when the truth has normals and the vertex lies
+    within two sample spacings of it (so the sampling does not show as noise), else to the sample."""
     alignment: np.ndarray
     """4x4 rigid ICP transform applied to the reconstruction (identity without ICP)."""
     samples: tuple[int, int]
@@ -83,13 +103,15 @@ class SurfaceComparison:
 
 
 def culled_samples(geometry: trimesh.Trimesh | trimesh.PointCloud, views: Views, intrinsics: Intrinsics,
-                   spacing: float = 0.01, tolerance: float = TOLERANCE) -> np.ndarray:
-    """Surface samples of ``geometry`` (:func:`surface_samples`) that some view saw (:func:`.culling.seen_mask`)."""
-    points = surface_samples(geometry, spacing)
-    return points[seen_mask(points, views(), intrinsics, tolerance)]
+                   spacing: float = 0.01, tolerance: float = TOLERANCE) -> Samples:
+    """Surface samples of ``geometry`` (:func:`oriented_samples`) that some view saw
+    (:func:`.culling.seen_mask`)."""
+    points, normals = oriented_samples(geometry, spacing)
+    seen = seen_mask(points, views(), intrinsics, tolerance)
+    return Samples(points[seen], None if normals is None else normals[seen])
 
 
-def compare_surfaces(reconstruction: trimesh.Trimesh | trimesh.PointCloud, truth: np.ndarray, views: Views,
+def compare_surfaces(reconstruction: trimesh.Trimesh | trimesh.PointCloud, truth: Samples, views: Views,
                      intrinsics: Intrinsics, spacing: float = 0.01, icp: bool = False, threshold: float = 0.05,
                      tolerance: float = TOLERANCE) -> SurfaceComparison:
     """Sample the reconstruction, cull it with its views (the estimated poses), optionally ICP-align it
@@ -99,16 +121,22 @@ def compare_surfaces(reconstruction: trimesh.Trimesh | trimesh.PointCloud, truth
     Raises:
         ValueError: a surface is empty after culling.
     """
-    rec = culled_samples(reconstruction, views, intrinsics, spacing, tolerance)
+    rec = culled_samples(reconstruction, views, intrinsics, spacing, tolerance).points
     if len(rec) == 0 or len(truth) == 0:
         raise ValueError(f"{'reconstruction' if len(rec) == 0 else 'ground truth'} is empty after culling")
     align = np.eye(4)
     if icp:
-        align, rec, _ = trimesh.registration.icp(rec, truth, max_iterations=30, reflection=False, scale=False)
+        align, rec, _ = trimesh.registration.icp(rec, truth.points, max_iterations=30, reflection=False,
+                                                 scale=False)
     vertices = np.asarray(reconstruction.vertices, dtype=np.float64)
     vertex_error = np.full(len(vertices), np.nan)
     if isinstance(reconstruction, trimesh.Trimesh) and len(vertices):
         kept = seen_mask(vertices, views(), intrinsics, tolerance)
         moved = vertices[kept] @ align[:3, :3].T + align[:3, 3]
-        vertex_error[kept] = cKDTree(truth).query(moved, workers=-1)[0]
-    return SurfaceComparison(mesh_metrics(rec, truth, threshold), vertex_error, align, (len(rec), len(truth)))
+        distance, nearest = cKDTree(truth.points).query(moved, workers=-1)
+        if truth.normals is not None:
+            plane = np.abs(np.einsum("ij,ij->i", moved - truth.points[nearest], truth.normals[nearest]))
+            distance = np.where(distance < 2 * spacing, plane, distance)
+        vertex_error[kept] = distance
+    metrics = mesh_metrics(rec, truth.points, threshold)
+    return SurfaceComparison(metrics, vertex_error, align, (len(rec), len(truth)))
