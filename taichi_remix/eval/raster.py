@@ -148,6 +148,12 @@ class MeshRenderer:
                 self._colors.from_numpy(np.ascontiguousarray(colors, dtype=np.float32))
                 self._faces.from_numpy(np.ascontiguousarray(faces, dtype=np.int32))
 
+    @classmethod
+    def from_mesh(cls, mesh) -> "MeshRenderer":
+        """A renderer of a trimesh mesh with its vertex colours (grey when it has none)."""
+        colors = np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0 if mesh.visual.kind == "vertex" else None
+        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
+
     def render(self, intrinsics: Intrinsics, pose: np.ndarray, near: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
         """Render the mesh seen from camera-to-world ``pose``.
 

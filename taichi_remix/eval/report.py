@@ -152,8 +152,7 @@ def _rendering_metrics(run: Path, sequence: Sequence, estimate: dict[int, np.nda
         mesh = read_ply(run / name)
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             continue
-        colors = mesh.visual.vertex_colors[:, :3] / 255.0 if mesh.visual.kind == "vertex" else None
-        renderer = MeshRenderer(np.asarray(mesh.vertices), np.asarray(mesh.faces), colors)
+        renderer = MeshRenderer.from_mesh(mesh)
         scores: dict[int, FrameScores] = {}
         for i in indices:
             frame = sequence[i]
