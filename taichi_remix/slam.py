@@ -16,7 +16,8 @@ computes without the GIL; :attr:`Reconstruction.overlap` measures how much.
 Checkpoints: :meth:`Reconstruction.checkpoint` pickles the whole run at a frame boundary (volumes as their
 blocks, networks, optimisers, keyframes, random generators, poses, the next frame's index) once the
 worker has caught up; :meth:`Reconstruction.restore` rebuilds it in a new process, and the run continues
-from :attr:`Reconstruction.next_frame` as if it had never stopped (bitwise, when deterministic).
+from :attr:`Reconstruction.next_frame` as if it had never stopped (when deterministic: to float
+rounding; torch's CPU kernels are not always bitwise reproducible across processes).
 """
 
 import contextlib
