@@ -10,18 +10,16 @@ in its own process (Taichi initialises once per process), some through the conso
 
 import errno
 import os
-import select
 import shutil
 import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from processes import console_script, start_until
 from taichi_remix.cli.main import cli
 
 from taichi_remix.synth import generate
@@ -56,12 +54,6 @@ def invoke(*args):
 
 def fuse(seq: Path, out: Path, *extra):
     return invoke("--arch", "cpu", "fuse", seq, "--out", out, "--residual", "off", *extra)
-
-
-def console_script() -> str:
-    exe = shutil.which("taichi-remix", path=str(Path(sys.executable).parent))
-    assert exe, "console script taichi-remix is not installed beside this Python"
-    return exe
 
 
 def stderr_lines(stderr: str) -> list[str]:
@@ -399,15 +391,7 @@ def test_ctrl_c_mid_run_leaves_partial_outputs_and_resumes(tmp_path):
     run = tmp_path / "run"
     args = [console_script(), "--arch", "cpu", "fuse", str(seq), "--out", str(run), "--residual", "off",
             "--no-eval"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    seen, deadline = b"", time.monotonic() + 240
-    while f" 2/{n} ".encode() not in seen:  # the progress bar: two frames done
-        ready, _, _ = select.select([proc.stderr], [], [], max(0.0, deadline - time.monotonic()))
-        chunk = os.read(proc.stderr.fileno(), 4096) if ready else b""
-        if not chunk:
-            proc.kill()
-            pytest.fail(f"no progress before the deadline or the end: {seen.decode(errors='replace')}")
-        seen += chunk
+    proc, seen = start_until(args, 2, n, timeout=240)  # the progress bar: two frames done
     proc.send_signal(signal.SIGINT)
     _, rest = proc.communicate(timeout=120)
     stderr = (seen + rest).decode(errors="replace")

@@ -1,19 +1,12 @@
 """Resume: a deterministic run killed with SIGKILL mid-sequence and resumed from its last checkpoint ends
 where the uninterrupted run does (trajectory within 1e-6 m, the same meshes to float rounding)."""
 
-import os
-import re
-import select
-import shutil
 import signal
 import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
-import pytest
 import trimesh
+from processes import console_script, start_until
 from scipy.spatial import cKDTree
 from small_runs import SMALL_MAPPING, SMALL_SEARCH
 
@@ -25,23 +18,7 @@ DETERMINISTIC = ["--set", "system.deterministic=true", "--set", "system.checkpoi
 
 
 def command(*args) -> list[str]:
-    exe = shutil.which("taichi-remix", path=str(Path(sys.executable).parent))
-    assert exe, "console script taichi-remix is not installed beside this Python"
-    return [exe, "--arch", "cpu", "fuse", *map(str, args), "--no-eval"]
-
-
-def run_until(args: list[str], frames: int, timeout: float = 600) -> subprocess.Popen:
-    """Start ``args`` and return once its progress bar on stderr counts ``frames`` frames done."""
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    seen, deadline = b"", time.monotonic() + timeout
-    while max(map(int, re.findall(rb" (\d+)/%d " % FRAMES, seen)), default=0) < frames:
-        ready, _, _ = select.select([proc.stderr], [], [], max(0.0, deadline - time.monotonic()))
-        chunk = os.read(proc.stderr.fileno(), 4096) if ready else b""
-        if not chunk:
-            proc.kill()
-            pytest.fail(f"never {frames} frames: {seen.decode(errors='replace')}")
-        seen += chunk
-    return proc
+    return [console_script(), "--arch", "cpu", "fuse", *map(str, args), "--no-eval"]
 
 
 def test_sigkilled_run_resumes_to_the_uninterrupted_result(tmp_path):
@@ -51,7 +28,7 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_result(tmp_path):
     done = subprocess.run(command(seq, "--out", reference, *settings), check=False, capture_output=True, timeout=600)
     assert done.returncode == 0, done.stderr.decode(errors="replace")
 
-    proc = run_until(command(seq, "--out", killed, *settings), 11)  # after the checkpoint at frame 10
+    proc, _ = start_until(command(seq, "--out", killed, *settings), 11, FRAMES)  # after the checkpoint at 10
     proc.send_signal(signal.SIGKILL)  # no handler, no cleanup: the checkpoint is all there is
     proc.wait(timeout=60)
     assert (killed / "checkpoint" / "state.pt").is_file() and not (killed / "traj.txt").exists()
