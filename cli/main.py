@@ -73,7 +73,7 @@ def info(seq: Path, probe_frames: int, **options) -> None:
 
 @cli.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--scene", default="room", show_default=True, help="Procedural scene (room, apartment).")
+@click.option("--scene", default="room", show_default=True, help="Procedural scene (room, apartment, hall: a deep hall, median depth above 3 m).")
 @click.option("--frames", type=click.IntRange(min=1), default=100, show_default=True)
 @click.option("--width", type=click.IntRange(min=16), default=320, show_default=True)
 @click.option("--height", type=click.IntRange(min=16), default=240, show_default=True)

@@ -49,24 +49,49 @@ class TrackingConfig:
     """At most this many improving particles (template order) form the advanced set."""
     constant_velocity: bool = False
     """Start each frame from the constant-velocity prediction instead of the previous pose."""
+    max_depth: float = 0.0
+    """Depth cut-off in metres for the tracked pixels (0 = none; the authors' ``cut_dist``)."""
+    min_normal_cos: float = 0.0
+    """Track only pixels whose surface normal is within acos(this) of the viewing ray (0 = any)."""
+    edge_jump: float = math.inf
+    """Skip pixels on depth edges: a neighbour 2 px away differs by more than this fraction of the
+    depth per pixel (inf = keep them)."""
+    lost_point_cost: float = 1.0
+    """A point a candidate pose moves off the observed voxels counts as this many fully truncated ones."""
     min_valid_points: int = 50
     """A frame with fewer valid sampled depth points than this is flagged as untracked."""
     max_fitness: float = 0.5
-    """A frame whose final fitness (mean |TSDF| in truncation units) exceeds this is flagged as lost."""
+    """Flag threshold of the first tracked frame, before a noise floor exists (mean |TSDF|, truncation units)."""
+    flag_level: float = 0.5
+    """Flag a frame whose fitness lies this far from the noise floor towards 1 (a complete misfit)."""
+    noise_floor_frames: int = 30
+    """The noise floor is the median fitness of this many recent well-tracked frames."""
     early_stop: bool = True
     """Stop the search before ``iterations`` once it converged (the paper always runs all of them)."""
     stop_gain: float = 0.01
     """Converged: a whole template cycle lowered the fitness by less than this fraction."""
-    refine_iterations: int = 5
+    refine_iterations: int = 10
     """Gauss-Newton steps on the trilinear TSDF after the search (sub-voxel accuracy; 0 = off)."""
     coarse_stage_fitness: float = 0.5
-    """Search the coarse grid first when the start pose fits the moving volume worse than this."""
+    """Coarse-stage trigger before a noise floor exists (start fitness above it)."""
+    coarse_stage_level: float = 0.5
+    """Search the coarse grid first when the start pose fits this far from the noise floor towards 1."""
     coarse_iterations: int = 10
     """Iterations of that coarse-grid stage (0 = never)."""
     coarse_init_search_size: float = 0.05
     """Start search size of the coarse-grid stage per dimension."""
     coarse_scale_coefficient: float = 0.5
     """s_c of the coarse-grid stage (its fitness is in units of the coarse truncation)."""
+
+
+@dataclass
+class SensorConfig:
+    """What the depth sensor can measure: readings beyond its range are treated as missing."""
+
+    max_depth: float = 10.0
+    """Depth readings beyond this (metres) are dropped before tracking, fusion and mapping (0 = keep all).
+    Structured-light and stereo noise grows with the square of the depth, and outliers at tens of metres
+    (a RealSense D435 reads 10-41 m in a tenth of some frames' pixels) only allocate blocks far away."""
 
 
 @dataclass
@@ -219,6 +244,8 @@ class SystemConfig:
 class Config:
     """The whole resolved configuration of a run."""
 
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    """The depth sensor's range."""
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     """Camera tracking."""
     moving_volume: MovingVolumeConfig = field(default_factory=MovingVolumeConfig)
@@ -441,7 +468,7 @@ def format_config(cfg: Config, header: str = "") -> str:
         docs = field_docs(type(getattr(cfg, section)))
         lines.append(f"{section}:")
         for key, value in values.items():
-            lines.append(f"  # {docs.get(key, '')}")
+            lines += [f"  # {line.strip()}" for line in (docs.get(key) or "").splitlines() or [""]]
             dumped = yaml.safe_dump({key: value}, default_flow_style=True, width=1000).strip()[1:-1]
             lines.append(f"  {dumped}")
     return "\n".join(lines) + "\n"

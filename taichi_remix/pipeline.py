@@ -72,6 +72,7 @@ class ExplicitPipeline:
     def process(self, frame: Frame) -> TrackedFrame:
         """Track ``frame`` (the first one is placed at its ground truth or the identity) and fuse it."""
         t0 = time.perf_counter()
+        frame = frame.within_range(self.cfg.sensor.max_depth)
         if self.ground_truth:
             return self._fuse_at_ground_truth(frame)
         if self.moving is None:  # no map yet: the first frame with depth starts it

@@ -82,6 +82,7 @@ class Reconstruction:
 
     def process(self, frame: Frame) -> Progress:
         """Track (or place) and fuse one frame, then hand it to the backend."""
+        frame = frame.within_range(self.cfg.sensor.max_depth)
         if self._t0 is None:
             self._t0 = time.perf_counter()
         t0 = time.perf_counter()

@@ -19,7 +19,8 @@ def make_volume(voxel=0.02, trunc=0.06, max_weight=np.inf, color=True):
 
 def reference_update(blocks, frames, touched, voxel, trunc, max_weight):
     """NumPy projective TSDF fusion of ``frames`` into the voxels of ``blocks``, each frame updating the
-    blocks it touched (the rule of the Taichi kernels)."""
+    blocks it touched (the rule of the Taichi kernels: bilinear depth on smooth surfaces, else the
+    nearest pixel)."""
     from taichi_remix.volume.sparse import BEHIND_BAND
 
     idx = (blocks.coords[:, None, None, None, :] * 8
@@ -46,6 +47,19 @@ def reference_update(blocks, frames, touched, voxel, trunc, max_weight):
         ui, vi = u[inside].astype(int), v[inside].astype(int)
         d = np.zeros(len(x))
         d[inside] = depth[vi, ui]
+        # Bilinear depth where the four pixels around the projection are valid and within a truncation.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            uf, vf = intr.fx * p[:, 0] / z + intr.cx, intr.fy * p[:, 1] / z + intr.cy
+        u0, v0 = np.floor(np.where(inside, uf, 0)).astype(int), np.floor(np.where(inside, vf, 0)).astype(int)
+        quad = inside & (u0 >= 0) & (u0 + 1 < intr.width) & (v0 >= 0) & (v0 + 1 < intr.height)
+        q0, r0 = u0[quad], v0[quad]
+        four = np.stack([depth[r0, q0], depth[r0, q0 + 1], depth[r0 + 1, q0], depth[r0 + 1, q0 + 1]])
+        spread = four.max(0) - four.min(0)
+        smooth = (four.min(0) > 0) & (spread < trunc)
+        ambiguous[np.flatnonzero(quad)[np.abs(spread - trunc) < 1e-5]] = True
+        a, b = uf[quad] - q0, vf[quad] - r0
+        bilinear = (1 - b) * ((1 - a) * four[0] + a * four[1]) + b * ((1 - a) * four[2] + a * four[3])
+        d[np.flatnonzero(quad)[smooth]] = bilinear[smooth]
         sdf = d - z
         upd = inside & (d > 0) & (sdf >= -BEHIND_BAND * trunc) & np.repeat(in_frame, 512)
         ambiguous |= inside & (d > 0) & ((np.abs(sdf + BEHIND_BAND * trunc) < 1e-5)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from collections.abc import Sequence as _SequenceABC
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +35,12 @@ class Frame:
     depth: np.ndarray
     intrinsics: Intrinsics
     gt_pose: np.ndarray | None = None
+
+    def within_range(self, max_depth: float) -> Frame:
+        """This frame with depth beyond ``max_depth`` metres set to missing (itself when none is, or 0)."""
+        if max_depth <= 0 or not (self.depth > max_depth).any():
+            return self
+        return dataclasses.replace(self, depth=np.where(self.depth > max_depth, 0.0, self.depth).astype(np.float32))
 
 
 @dataclass(frozen=True)

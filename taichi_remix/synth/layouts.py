@@ -1,8 +1,9 @@
-"""The named scenes: one furnished room, and an apartment of four rooms joined by doorways.
+"""The named scenes: one furnished room, an apartment of four rooms joined by doorways, and a deep hall.
 
 Each layout is fixed by its name; the seed only nudges the furniture (see :func:`scene.assemble`).
 Camera paths: the room is circled around its table, looking inwards; the apartment loop goes
-living room -> kitchen -> study -> bedroom -> living room, straight through each doorway.
+living room -> kitchen -> study -> bedroom -> living room, straight through each doorway; the hall is
+walked near its walls, looking across it (4-7 m), where Kinect-like depth noise nears the truncation.
 """
 
 from __future__ import annotations
@@ -169,4 +170,37 @@ def apartment(rng: np.random.Generator) -> Scene:
     return assemble("apartment", fixed, groups, np.array(path), gaze, rng)
 
 
-SCENES: dict[str, Callable[[np.random.Generator], Scene]] = {"room": room, "apartment": apartment}
+def hall(rng: np.random.Generator) -> Scene:
+    """A deep 11 x 7 m hall: the camera walks near the walls looking across it (median depth above 3 m)."""
+    fixed = (slabs(0, 0, 11, 7, HEIGHT, PARQUET, CEILING) + outer_walls(0, 0, 11, 7, HEIGHT, tuple(PLASTER[:4]))
+             + place(picture(1.2, 0.8, ART[0]), 3.0, 7.0) + place(picture(1.0, 0.6, ART[1]), 8.0, 7.0)
+             + place(picture(0.9, 0.7, ART[2]), 5.5, 0.0, 180) + place(picture(1.0, 0.6, ART[0]), 11.0, 3.5, -90)
+             + place(picture(0.8, 0.6, ART[1]), 0.0, 4.0, 90) + place(switch(WHITE), 0.0, 1.2, 90)
+             + place(shelf(1.6, 0.35, 2.0, 6, DARK_WOOD, PLASTER[4])
+                     + place(trinkets(BRIGHT, 1), 0, -0.02, 0, shelf_levels(2.0, 6)[2]), 6.5, 6.805)
+             + place(shelf(1.4, 0.35, 1.8, 5, WOOD, PLASTER[1])
+                     + place(trinkets(BRIGHT, 2), 0, -0.02, 0, shelf_levels(1.8, 5)[3]), 10.805, 5.2, -90)
+             + [box(2.0, 0.3, 0, 2.2, 0.5, 0.9, WHITE), box(0.3, 5.6, 0, 0.5, 1.6, 1.1, DARK_WOOD)]
+             # Pillars down the middle and cabinets along the walls: structure at every depth.
+             + [cylinder(x, 3.5, 0, 0.22, HEIGHT, PLASTER[4]) for x in (2.8, 8.2)]
+             + [box(4.2, 6.75, 0, 1.0, 0.5, 1.4, BLUE), box(8.6, 0.25, 0, 1.2, 0.5, 1.2, DARK_WOOD),
+                box(10.75, 2.0, 0, 0.5, 1.0, 0.8, GREEN), box(0.25, 2.6, 0, 0.5, 0.9, 1.6, WOOD)])
+    groups = [
+        Group(place(table(1.8, 0.9, 0.76, WOOD, METAL) + place(trinkets(BRIGHT, 0), 0, 0, 0, 0.76),
+                    5.5, 3.5, 8), shift=0.1, turn=np.radians(8)),
+        Group(place(chair(DARK_WOOD, FABRIC), 5.5, 4.25, 180)),
+        Group(place(sofa(2.2, FABRIC, CUSHION), 8.6, 6.3, 0), shift=0.05, turn=0.0),
+        Group(place([box(0, 0, 0, 0.6, 0.6, 0.6, GREEN), box(0.03, 0.02, 0.6, 0.4, 0.3, 0.3, BLUE, -30)],
+                    9.8, 0.8, 20), shift=0.08, turn=np.radians(15)),
+        Group(place(floor_lamp(WHITE, METAL), 0.5, 0.5)),
+        Group([sphere(3.2, 4.9, 0, 0.2, ART[2])], shift=0.1),
+        Group([cylinder(7.8, 2.6, 0, 0.25, 1.0, BLUE)], shift=0.08),
+        Group(place(round_table(0.45, 0.74, WOOD, METAL) + place(trinkets(BRIGHT, 3), 0, 0, 0, 0.74), 2.6, 2.6)),
+    ]
+    path = [(1.4, 1.4), (4.0, 1.2), (7.0, 1.2), (9.6, 1.4), (9.8, 3.5), (9.6, 5.6), (7.0, 5.8), (4.0, 5.8),
+            (1.4, 5.6), (1.2, 3.5)]
+    gaze = [70, 85, 90, 75, 85, 70, 85, 90, 75, 85]
+    return assemble("hall", fixed, groups, np.array(path), gaze, rng)
+
+
+SCENES: dict[str, Callable[[np.random.Generator], Scene]] = {"room": room, "apartment": apartment, "hall": hall}

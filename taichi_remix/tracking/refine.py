@@ -18,6 +18,9 @@ from ..volume.query import query_with_gradients
 from ..volume.sparse import SparseVolume
 
 
+MAX_RETRIES = 4
+
+
 def _residuals(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray):
     """(rotated points R p [M, 3], TSDF [M], gradient [M, 3], valid [M]) at ``pose``."""
     rotated = points_cam @ pose[:3, :3].T
@@ -26,25 +29,28 @@ def _residuals(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray):
     return rotated, tsdf.numpy().astype(np.float64), grad.numpy().astype(np.float64), valid.numpy()
 
 
-def _cost(tsdf: np.ndarray, valid: np.ndarray, reference: int, huber: float) -> float:
-    """Mean Huber cost, points lost relative to ``reference`` counting as fully truncated (as in the search)."""
+def _cost(tsdf: np.ndarray, valid: np.ndarray, reference: int, huber: float, lost_cost: float = 1.0) -> float:
+    """Mean Huber cost; each point lost relative to ``reference`` adds ``lost_cost`` times the cost of a
+    fully truncated point (as in the search)."""
     r = np.abs(tsdf[valid])
     rho = np.where(r < huber, 0.5 * r * r, huber * (r - 0.5 * huber))
-    lost = max(reference - len(r), 0)
-    return float((rho.sum() + lost * huber * (1.0 - 0.5 * huber)) / max(len(r), reference, 1))
+    lost = lost_cost * max(reference - len(r), 0)
+    return float((rho.sum() + lost * huber * (1.0 - 0.5 * huber)) / max(len(r) + lost, 1))
 
 
 def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, iterations: int,
-                huber: float = 0.3, damping: float = 1e-3) -> np.ndarray:
+                huber: float = 0.3, damping: float = 1e-3, lost_cost: float = 1.0) -> np.ndarray:
     """Refine camera-to-world ``pose`` by at most ``iterations`` damped Gauss-Newton steps.
 
     Args:
         volume: the volume tracked against.
         points_cam: [M, 3] camera-frame points of the frame.
         pose: 4x4 start pose (the search's result).
-        iterations: Gauss-Newton steps; a step that does not lower the cost is rejected and ends the loop.
+        iterations: Gauss-Newton steps; a step that does not lower the cost is retried with 10x the
+            damping (at most ``MAX_RETRIES`` times) before the loop ends.
         huber: Huber threshold in truncation units.
         damping: Levenberg-Marquardt damping relative to the diagonal.
+        lost_cost: weight of a point that leaves the observed voxels, relative to a truncated one.
     """
     pose = np.array(pose, dtype=np.float64)
     points_cam = np.asarray(points_cam, dtype=np.float64)
@@ -52,7 +58,8 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
         return pose
     rotated, tsdf, grad, valid = _residuals(volume, points_cam, pose)
     reference = int(valid.sum())
-    cost = _cost(tsdf, valid, reference, huber)
+    cost = _cost(tsdf, valid, reference, huber, lost_cost)
+    lam = damping
     for _ in range(iterations):
         use = valid & (np.abs(tsdf) < 1.0)
         if use.sum() < 6:
@@ -61,15 +68,27 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
         J = np.concatenate([g, np.cross(rotated[use], g)], axis=1)  # d tsdf / d (delta, omega)
         w = huber / np.maximum(np.abs(r), huber)  # Huber weights: 1 inside the threshold
         H = J.T @ (w[:, None] * J)
-        H[np.diag_indices(6)] *= 1.0 + damping
-        step = -np.linalg.solve(H, J.T @ (w * r))
-        candidate = pose.copy()
-        candidate[:3, :3] = so3_exp(step[3:]) @ pose[:3, :3]
-        candidate[:3, 3] = pose[:3, 3] + step[:3]
-        c_rotated, c_tsdf, c_grad, c_valid = _residuals(volume, points_cam, candidate)
-        c_cost = _cost(c_tsdf, c_valid, reference, huber)
-        if not c_cost < cost:
+        b = J.T @ (w * r)
+        improved = False
+        for _retry in range(MAX_RETRIES):  # Levenberg-Marquardt: a rejected step retries shorter
+            A = H.copy()
+            A[np.diag_indices(6)] *= 1.0 + lam
+            step = -np.linalg.solve(A, b)
+            candidate = pose.copy()
+            candidate[:3, :3] = so3_exp(step[3:]) @ pose[:3, :3]
+            candidate[:3, 3] = pose[:3, 3] + step[:3]
+            c_rotated, c_tsdf, c_grad, c_valid = _residuals(volume, points_cam, candidate)
+            c_cost = _cost(c_tsdf, c_valid, reference, huber, lost_cost)
+            if c_cost < cost:
+                improved = True
+                lam = max(lam * 0.3, damping)
+                break
+            lam *= 10.0
+        if not improved:
             break
+        converged = cost - c_cost < 1e-6 * cost
         pose, cost = candidate, c_cost
         rotated, tsdf, grad, valid = c_rotated, c_tsdf, c_grad, c_valid
+        if converged:
+            break
     return pose

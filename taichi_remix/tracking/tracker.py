@@ -18,14 +18,15 @@ steps jitter with the depth noise); and a start pose that fits badly is first se
 coarse grid, whose 20 cm band still sees offsets beyond the fine volume's 3 cm.
 """
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..config import TrackingConfig
-from ..geometry import pixel_rays
 from ..io.frame import Frame
 from ..volume.sparse import SparseVolume
+from .points import FramePoints, PointFilter
 from .pst import templates
 from .refine import refine_pose
 from .score import particle_poses, score_particles
@@ -47,51 +48,67 @@ class TrackResult:
     """False when the frame was flagged: too few valid points or fitness above the threshold."""
 
 
-def sample_points(frame: Frame, stride: int, offset: int) -> np.ndarray:
-    """Camera-frame points [M, 3] of the valid-depth pixels on a grid shifted by ``offset``.
-
-    ``stride`` is the pixel stride at 640 pixels of width, scaled to the frame's width, so a frame
-    yields about as many points as the paper's 640x480 frames at any resolution.
-    """
-    step = max(1, round(stride * frame.intrinsics.width / 640))
-    o = offset % step
-    depth = frame.depth[o::step, o::step]
-    rays = pixel_rays(frame.intrinsics)[o::step, o::step]
-    valid = depth > 0
-    return rays[valid] * depth[valid, None]
-
-
 class Tracker:
     """Tracks frames against a volume (the moving volume) with the configured template schedule."""
 
     def __init__(self, cfg: TrackingConfig, template_cache=None):
         self.cfg = cfg
         self.templates = templates(tuple(cfg.pst_sizes), cfg.templates_per_size, template_cache)
+        self.point_filter = PointFilter(cfg.max_depth, cfg.min_normal_cos, edge_jump=cfg.edge_jump)
+        self.recent_fitness: deque[float] = deque(maxlen=cfg.noise_floor_frames)
+        """Final fitness of the last well-tracked frames (the running noise floor)."""
+
+    def noise_floor(self) -> float | None:
+        """Median fitness of the recent well-tracked frames (None before the first): what noise alone costs."""
+        return float(np.median(self.recent_fitness)) if self.recent_fitness else None
+
+    def threshold(self, level: float, fixed: float) -> float:
+        """The fitness ``level`` of the way from the noise floor to a complete misfit (1), or ``fixed``
+        before any frame was tracked.
+
+        A fixed threshold flagged nearly every frame of a deep room, whose Kinect noise alone scores
+        0.56, and fired the coarse stage on noise; halfway from the floor to 1 keeps today's 0.5 on
+        clean data (floor near 0) and follows the sensor on noisy data.
+        """
+        floor = self.noise_floor()
+        return fixed if floor is None else floor + level * (1.0 - floor)
 
     def track(self, frame: Frame, volume: SparseVolume, init_pose: np.ndarray,
               coarse: SparseVolume | None = None) -> TrackResult:
         """Estimate the camera-to-world pose of ``frame``, starting from ``init_pose``.
 
         When ``coarse`` (the coarse grid) is given and the start pose fits the fine volume worse than
-        ``coarse_stage_fitness``, the search first runs ``coarse_iterations`` against the coarse grid,
-        whose wide truncation still sees offsets the fine volume's band cannot.
+        the coarse-stage threshold, the search first runs ``coarse_iterations`` against the coarse grid,
+        whose wide truncation still sees offsets the fine volume's band cannot; its result is kept only
+        if it fits the fine volume better than the start. A final pose that fits worse than the start
+        gives way to the start. The frame is flagged when it keeps too few valid points or its fitness
+        exceeds the flag threshold (:meth:`threshold`).
         """
         cfg = self.cfg
-        pose = np.array(init_pose, dtype=np.float64)
-        check = sample_points(frame, cfg.pixel_strides[-1], 0)
+        start = np.array(init_pose, dtype=np.float64)
+        points = FramePoints(frame.depth, frame.intrinsics, self.point_filter)
+        check = points.sample(cfg.pixel_strides[-1], 0)
         if len(check) == 0:
-            return TrackResult(pose, np.inf, 0, np.full(6, cfg.init_search_size), False)
-        start_fitness = _fitness(volume, check, pose)[0]
-        if coarse is not None and cfg.coarse_iterations > 0 and not start_fitness <= cfg.coarse_stage_fitness:
-            pose, _ = self._search(frame, coarse, pose, cfg.coarse_init_search_size, cfg.coarse_iterations,
-                                   cfg.coarse_scale_coefficient, interpolate=True)
-        pose, size = self._search(frame, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
-        pose = refine_pose(volume, check, pose, cfg.refine_iterations)
+            return TrackResult(start, np.inf, 0, np.full(6, cfg.init_search_size), False)
+        start_fit = _fitness(volume, check, start, cfg.lost_point_cost)
+        pose = start
+        coarse_trigger = self.threshold(cfg.coarse_stage_level, cfg.coarse_stage_fitness)
+        if coarse is not None and cfg.coarse_iterations > 0 and not start_fit[0] <= coarse_trigger:
+            moved, _ = self._search(points, coarse, pose, cfg.coarse_init_search_size, cfg.coarse_iterations,
+                                    cfg.coarse_scale_coefficient, interpolate=True)
+            if _fitness(volume, check, moved, cfg.lost_point_cost, start_fit[1])[0] < start_fit[0]:
+                pose = moved
+        pose, size = self._search(points, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
+        pose = refine_pose(volume, check, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost)
         fitness, count = _fitness(volume, check, pose)
-        ok = count >= cfg.min_valid_points and fitness <= cfg.max_fitness
+        if _fitness(volume, check, pose, cfg.lost_point_cost, start_fit[1])[0] > start_fit[0]:
+            pose, (fitness, count) = start, start_fit
+        ok = count >= cfg.min_valid_points and fitness <= self.threshold(cfg.flag_level, cfg.max_fitness)
+        if ok:
+            self.recent_fitness.append(fitness)
         return TrackResult(pose, fitness, count, size, ok)
 
-    def _search(self, frame: Frame, volume: SparseVolume, pose: np.ndarray, init_size: float,
+    def _search(self, frame_points: FramePoints, volume: SparseVolume, pose: np.ndarray, init_size: float,
                 iterations: int, scale: float, interpolate: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``iterations`` steps of the randomized search from ``pose``; returns the pose and the search size.
 
@@ -104,9 +121,9 @@ class Tracker:
         for k in range(iterations):
             n_particles = cfg.pst_sizes[k % len(cfg.pst_sizes)]
             rows = self.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
-            points = sample_points(frame, cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
+            points = frame_points.sample(cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
             fit, counts = score_particles(volume, points, pose, rows, size, interpolate)
-            fit = _penalise_lost_points(fit, counts)
+            fit = _penalise_lost_points(fit, counts, cfg.lost_point_cost)
             current.append(float(fit[0]))
             if cfg.early_stop and k >= 2 * cycle - 1 and current[k] > (1.0 - cfg.stop_gain) * current[k - cycle]:
                 break  # a whole template cycle gained less than stop_gain: converged (or stuck)
@@ -124,20 +141,28 @@ class Tracker:
         return pose, size
 
 
-def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray,
-             interpolate: bool = False) -> tuple[float, int]:
-    """Fitness and counted points of ``points`` (camera frame) at ``pose``."""
-    fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6), interpolate)
-    return float(fit[0]), int(counts[0])
+def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray, lost_cost: float = 0.0,
+             reference: int = 0) -> tuple[float, int]:
+    """Fitness and counted points of ``points`` (camera frame) at ``pose``; with ``lost_cost``, each point
+    counted fewer than ``reference`` adds that many fully truncated ones (to compare two poses)."""
+    fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6))
+    count = int(counts[0])
+    lost = lost_cost * max(reference - count, 0)
+    if count == 0:
+        return np.inf, 0
+    return float((fit[0] * count + lost) / (count + lost)), count
 
 
-def _penalise_lost_points(fitness: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Fitness with every point a particle sees fewer than the current pose (row 0) counted as |TSDF| = 1.
+def _penalise_lost_points(fitness: np.ndarray, counts: np.ndarray, lost_cost: float = 1.0) -> np.ndarray:
+    """Fitness with every point a particle sees fewer than the current pose (row 0) counted as
+    ``lost_cost`` points of |TSDF| = 1.
 
     The mean over observed points alone rewards poses that push points off the observed surface (behind
-    it, into unobserved voxels): a frame shifted by the truncation along the view then fits well.
+    it, into unobserved voxels): a frame shifted by the truncation along the view then fits well. A full
+    penalty (1) rewards poses that keep the frame on the mapped part of the scene, i.e. that move less
+    than the camera did, since the part of the view that is new is unobserved at the true pose.
     """
     ref = counts[0]
-    lost = np.maximum(ref - counts, 0)
+    lost = lost_cost * np.maximum(ref - counts, 0)
     with np.errstate(invalid="ignore"):
-        return np.where(counts > 0, (fitness * counts + lost) / np.maximum(counts, ref), np.inf).astype(np.float32)
+        return np.where(counts > 0, (fitness * counts + lost) / np.maximum(counts + lost, 1), np.inf).astype(np.float32)

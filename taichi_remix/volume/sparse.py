@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
+from ..errors import UserError
 from .layout import BLOCK, BLOCK_VOXELS, allocate_fields, ring_size_for
 
 # Blocks one frame may touch; a 640x480 frame at 1 cm touches well under 20 000.
@@ -23,6 +24,39 @@ MAX_TOUCHED_BLOCKS = 1 << 18
 # behind the true surface (about 6 mm at 4 m with Kinect noise). Frame-to-model tracking then walks the
 # camera forward frame after frame: 4.5 cm ATE over 200 noisy frames, 0.24 cm over 120 with this band.
 BEHIND_BAND = 2.0
+
+# Taichi 1.7.4 on the CPU segfaults once one pointer tree's cells hold about 2 GiB (measured: 165k colour
+# blocks of 12 KiB, 480k geometry blocks of 4 KiB); a volume stops short of it with VolumeFull instead.
+TREE_BYTES = 2 << 30
+
+
+class VolumeFull(UserError):
+    """A volume cannot take a frame without exceeding what its sparse storage can address (the user can
+    pick larger voxels or a shorter depth range)."""
+
+
+@ti.func
+def _depth_at(depth: ti.template(), uf, vf, u, v, band):
+    """Depth at sub-pixel (uf, vf): bilinear over the four surrounding pixels when all are valid and
+    within ``band`` of each other (one smooth surface), else the nearest pixel (u, v).
+
+    Nearest-pixel lookups step the projective distance by a whole pixel's depth range: on a floor seen
+    at grazing angles 4-5 m away at 320x240 that is +-3 cm, a full truncation, so a single frame's map
+    disagreed with the next frame by 0.2-0.3 truncations even without noise.
+    """
+    d = depth[v, u]
+    u0 = ti.cast(ti.floor(uf), ti.i32)
+    v0 = ti.cast(ti.floor(vf), ti.i32)
+    if 0 <= u0 and u0 + 1 < depth.shape[1] and 0 <= v0 and v0 + 1 < depth.shape[0]:
+        d00, d01 = depth[v0, u0], depth[v0, u0 + 1]
+        d10, d11 = depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]
+        lo = ti.min(ti.min(d00, d01), ti.min(d10, d11))
+        hi = ti.max(ti.max(d00, d01), ti.max(d10, d11))
+        if lo > 0 and hi - lo < band:
+            a = uf - u0
+            b = vf - v0
+            d = (1 - b) * ((1 - a) * d00 + a * d01) + b * ((1 - a) * d10 + a * d11)
+    return d
 
 
 @dataclass(frozen=True)
@@ -89,6 +123,9 @@ class SparseVolume:
         self._frame_id = 0
         self._last_touched = 0
         self._voxel_bytes = 8 + (16 if with_color else 0)
+        self.capacity = int(0.8 * TREE_BYTES / (BLOCK_VOXELS * self._voxel_bytes))
+        """Blocks this volume may allocate (Taichi crashes beyond TREE_BYTES in one sparse tree)."""
+        self._allocated = 0
 
     # ----- window -----------------------------------------------------------------------------------
     @property
@@ -149,7 +186,13 @@ class SparseVolume:
         self._touch_blocks(depth, pose32, *k, self._frame_id, 1 if sign > 0 else 0)
         n = int(self._n_touched[None])
         if n > MAX_TOUCHED_BLOCKS:
-            raise RuntimeError(f"a frame touched {n} blocks, more than the {MAX_TOUCHED_BLOCKS} supported")
+            raise VolumeFull(f"a frame touched {n} blocks, more than the {MAX_TOUCHED_BLOCKS} supported")
+        if sign > 0:
+            self._allocated = int(self._count_blocks())
+            if self._allocated > self.capacity:
+                raise VolumeFull(f"the {self.voxel_size * 100:g} cm volume holds {self._allocated} blocks, more "
+                                 f"than the {self.capacity} a Taichi sparse tree can address (2 GiB); use "
+                                 "larger voxels or a smaller sensor.max_depth")
         if self.with_color:
             self._update_voxels(depth, rgb, pose32, *k, n, float(sign))
         else:
@@ -211,10 +254,12 @@ class SparseVolume:
                 local = ti.Vector([i // (BLOCK * BLOCK), (i // BLOCK) % BLOCK, i % BLOCK])
                 p = p0 + step @ local
                 if p.z > 1e-6:
-                    u = ti.cast(ti.round(fx * p.x / p.z + cx), ti.i32)
-                    v = ti.cast(ti.round(fy * p.y / p.z + cy), ti.i32)
+                    uf = fx * p.x / p.z + cx
+                    vf = fy * p.y / p.z + cy
+                    u = ti.cast(ti.round(uf), ti.i32)
+                    v = ti.cast(ti.round(vf), ti.i32)
                     if 0 <= u < width and 0 <= v < height:
-                        d = depth[v, u]
+                        d = _depth_at(depth, uf, vf, u, v, self.trunc)
                         sdf = d - p.z
                         if d > 0 and sdf >= -BEHIND_BAND * self.trunc:
                             obs = ti.min(1.0, ti.max(-1.0, sdf / self.trunc))
