@@ -60,8 +60,8 @@ class TrackingConfig:
     """A point a candidate pose moves off the observed voxels counts as this many fully truncated ones."""
     min_valid_points: int = 50
     """A frame with fewer valid sampled depth points than this is flagged as untracked."""
-    max_fitness: float = 0.5
-    """Flag threshold of the first tracked frame, before a noise floor exists (mean |TSDF|, truncation units)."""
+    initial_noise_floor: float = 0.3
+    """Noise floor assumed before any frame was tracked (mean |TSDF|, truncation units)."""
     flag_level: float = 0.5
     """Flag a frame whose fitness lies this far from the noise floor towards 1 (a complete misfit)."""
     noise_floor_frames: int = 30
@@ -72,8 +72,6 @@ class TrackingConfig:
     """Converged: a whole template cycle lowered the fitness by less than this fraction."""
     refine_iterations: int = 10
     """Gauss-Newton steps on the trilinear TSDF after the search (sub-voxel accuracy; 0 = off)."""
-    coarse_stage_fitness: float = 0.5
-    """Coarse-stage trigger before a noise floor exists (start fitness above it)."""
     coarse_stage_level: float = 0.5
     """Search the coarse grid first when the start pose fits this far from the noise floor towards 1."""
     coarse_iterations: int = 10

@@ -44,13 +44,14 @@ def trackable(depth: np.ndarray, intr: Intrinsics, f: PointFilter) -> np.ndarray
     h, w = depth.shape
     if h <= 2 * step or w <= 2 * step:
         return ok
+    pad = np.pad(depth, step, mode="constant")
+    around = [pad[step:-step, :-2 * step], pad[step:-step, 2 * step:], pad[:-2 * step, step:-step],
+              pad[2 * step:, step:-step]]
+    near, far = np.minimum.reduce(around), np.maximum.reduce(around)
     if np.isfinite(f.edge_jump):
-        pad = np.pad(depth, step, mode="constant")
-        around = [pad[step:-step, :-2 * step], pad[step:-step, 2 * step:], pad[:-2 * step, step:-step],
-                  pad[2 * step:, step:-step]]
-        near, far = np.minimum.reduce(around), np.maximum.reduce(around)
         ok &= (near > 0) & (far - near <= f.edge_jump * depth * 2 * step)
-    if f.min_normal_cos > 0:
+    if f.min_normal_cos > 0:  # a normal needs its four neighbours
+        ok &= near > 0
         rays = pixel_rays(intr).astype(np.float32)
         pts = rays * depth[..., None]
         pad3 = np.pad(pts, ((step, step), (step, step), (0, 0)), mode="edge")

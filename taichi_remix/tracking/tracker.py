@@ -62,16 +62,17 @@ class Tracker:
         """Median fitness of the recent well-tracked frames (None before the first): what noise alone costs."""
         return float(np.median(self.recent_fitness)) if self.recent_fitness else None
 
-    def threshold(self, level: float, fixed: float) -> float:
-        """The fitness ``level`` of the way from the noise floor to a complete misfit (1), or ``fixed``
-        before any frame was tracked.
+    def threshold(self, level: float) -> float:
+        """The fitness ``level`` of the way from the noise floor to a complete misfit (1); before any frame
+        was tracked the floor is ``initial_noise_floor``.
 
-        A fixed threshold flagged nearly every frame of a deep room, whose Kinect noise alone scores
-        0.56, and fired the coarse stage on noise; halfway from the floor to 1 keeps today's 0.5 on
+        A fixed threshold of 0.5 flagged nearly every frame of a deep room, whose Kinect noise alone
+        scores 0.56, and fired the coarse stage on noise; halfway from the floor to 1 is about 0.5 on
         clean data (floor near 0) and follows the sensor on noisy data.
         """
         floor = self.noise_floor()
-        return fixed if floor is None else floor + level * (1.0 - floor)
+        floor = self.cfg.initial_noise_floor if floor is None else floor
+        return floor + level * (1.0 - floor)
 
     def track(self, frame: Frame, volume: SparseVolume, init_pose: np.ndarray,
               coarse: SparseVolume | None = None) -> TrackResult:
@@ -92,7 +93,7 @@ class Tracker:
             return TrackResult(start, np.inf, 0, np.full(6, cfg.init_search_size), False)
         start_fit = _fitness(volume, check, start, cfg.lost_point_cost)
         pose = start
-        coarse_trigger = self.threshold(cfg.coarse_stage_level, cfg.coarse_stage_fitness)
+        coarse_trigger = self.threshold(cfg.coarse_stage_level)
         if coarse is not None and cfg.coarse_iterations > 0 and not start_fit[0] <= coarse_trigger:
             moved, _ = self._search(points, coarse, pose, cfg.coarse_init_search_size, cfg.coarse_iterations,
                                     cfg.coarse_scale_coefficient, interpolate=True)
@@ -103,7 +104,7 @@ class Tracker:
         fitness, count = _fitness(volume, check, pose)
         if _fitness(volume, check, pose, cfg.lost_point_cost, start_fit[1])[0] > start_fit[0]:
             pose, (fitness, count) = start, start_fit
-        ok = count >= cfg.min_valid_points and fitness <= self.threshold(cfg.flag_level, cfg.max_fitness)
+        ok = count >= cfg.min_valid_points and fitness <= self.threshold(cfg.flag_level)
         if ok:
             self.recent_fitness.append(fitness)
         return TrackResult(pose, fitness, count, size, ok)
