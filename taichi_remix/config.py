@@ -56,6 +56,8 @@ class TrackingConfig:
     edge_jump: float = math.inf
     """Skip pixels on depth edges: a neighbour 2 px away differs by more than this fraction of the
     depth per pixel (inf = keep them)."""
+    noise_weights: bool = False
+    """Weight each tracked point by 1 / sigma(z) of ``sensor.depth_sigma`` (near points count more)."""
     lost_point_cost: float = 1.0
     """A point a candidate pose moves off the observed voxels counts as this many fully truncated ones."""
     min_valid_points: int = 50
@@ -90,6 +92,8 @@ class SensorConfig:
     """Depth readings beyond this (metres) are dropped before tracking, fusion and mapping (0 = keep all).
     Structured-light and stereo noise grows with the square of the depth, and outliers at tens of metres
     (a RealSense D435 reads 10-41 m in a tenth of some frames' pixels) only allocate blocks far away."""
+    depth_sigma: tuple[float, float, float] = (0.0012, 0.0019, 0.4)
+    """Depth noise model (a, b, z0): sigma(z) = a + b (z - z0)^2 metres (default: Kinect v1, Nguyen et al.)."""
 
 
 @dataclass

@@ -61,7 +61,9 @@ class ExplicitPipeline:
     @classmethod
     def from_config(cls, cfg: Config, ground_truth: bool = False, fine: bool = True) -> "ExplicitPipeline":
         """The pipeline of ``cfg``; ``fine``: keep the fine fusion volume (the explicit mesh)."""
-        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), Tracker(cfg.tracking), ground_truth=ground_truth)
+        sigma = cfg.sensor.depth_sigma if cfg.tracking.noise_weights else (0.0, 0.0, 0.0)
+        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), Tracker(cfg.tracking, depth_sigma=sigma),
+                   ground_truth=ground_truth)
 
     def _initial_pose(self) -> np.ndarray:
         last = self.good_poses[-1]

@@ -29,6 +29,10 @@ class PointFilter:
     """Least |cos| between the viewing ray and the surface normal (0 = every pixel with a normal)."""
     normal_step: int = 2
     """Pixel offset of the central differences that estimate the normal (scaled with width / 640)."""
+    depth_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Sensor noise model (a, b, z0): sigma(z) = a + b (z - z0)^2 metres; (0, 0, 0) = unweighted points."""
+    sigma_floor: float = 0.003
+    """Noise added in quadrature to the sensor's (the map's own error, metres)."""
     edge_jump: float = float("inf")
     """Neighbours ``normal_step`` px away that differ by more than this fraction of the depth per pixel
     make the pixel an edge (inf = no edge test)."""
@@ -64,10 +68,25 @@ def trackable(depth: np.ndarray, intr: Intrinsics, f: PointFilter) -> np.ndarray
     return ok
 
 
+def point_weights(z: np.ndarray, f: PointFilter) -> np.ndarray | None:
+    """Weights 1 / sigma(z) of points at depths ``z`` (mean 1), or None without a noise model.
+
+    The fitness is a mean |TSDF| (an L1 cost), whose efficient weights are the inverse noise: a point
+    at 1 m (Kinect v1: 1.6 mm) then counts as much as 6 points at 3 m (1.4 cm).
+    """
+    a, b, z0 = f.depth_sigma
+    if a <= 0 and b <= 0:
+        return None
+    sigma = a + b * (np.asarray(z, np.float64) - z0) ** 2
+    w = 1.0 / np.sqrt(sigma**2 + f.sigma_floor**2)
+    return (w / max(float(w.mean()), 1e-12)).astype(np.float32) if len(w) else w.astype(np.float32)
+
+
 class FramePoints:
     """A frame's trackable pixels, computed once, sampled on shifted grids by the search iterations."""
 
     def __init__(self, depth: np.ndarray, intr: Intrinsics, f: PointFilter):
+        self.filter = f
         self.depth = np.asarray(depth, dtype=np.float32)
         self.mask = trackable(self.depth, intr, f)
         self.rays = pixel_rays(intr)

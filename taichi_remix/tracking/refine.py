@@ -29,17 +29,21 @@ def _residuals(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray):
     return rotated, tsdf.numpy().astype(np.float64), grad.numpy().astype(np.float64), valid.numpy()
 
 
-def _cost(tsdf: np.ndarray, valid: np.ndarray, reference: int, huber: float, lost_cost: float = 1.0) -> float:
-    """Mean Huber cost; each point lost relative to ``reference`` adds ``lost_cost`` times the cost of a
-    fully truncated point (as in the search)."""
+def _cost(tsdf: np.ndarray, valid: np.ndarray, reference: float, huber: float, lost_cost: float = 1.0,
+          weights: np.ndarray | None = None) -> float:
+    """Weighted mean Huber cost; the weight lost relative to ``reference`` (the weight of the points valid
+    at the start) adds ``lost_cost`` times the cost of a fully truncated point (as in the search)."""
+    w = np.ones(len(tsdf)) if weights is None else weights
     r = np.abs(tsdf[valid])
     rho = np.where(r < huber, 0.5 * r * r, huber * (r - 0.5 * huber))
-    lost = lost_cost * max(reference - len(r), 0)
-    return float((rho.sum() + lost * huber * (1.0 - 0.5 * huber)) / max(len(r) + lost, 1))
+    kept = float(w[valid].sum())
+    lost = lost_cost * max(reference - kept, 0.0)
+    return float(((w[valid] * rho).sum() + lost * huber * (1.0 - 0.5 * huber)) / max(kept + lost, 1e-12))
 
 
 def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, iterations: int,
-                huber: float = 0.3, damping: float = 1e-3, lost_cost: float = 1.0) -> np.ndarray:
+                huber: float = 0.3, damping: float = 1e-3, lost_cost: float = 1.0,
+                weights: np.ndarray | None = None) -> np.ndarray:
     """Refine camera-to-world ``pose`` by at most ``iterations`` damped Gauss-Newton steps.
 
     Args:
@@ -51,14 +55,16 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
         huber: Huber threshold in truncation units.
         damping: Levenberg-Marquardt damping relative to the diagonal.
         lost_cost: weight of a point that leaves the observed voxels, relative to a truncated one.
+        weights: [M] per-point weights of the search (1 / sigma); the least squares use their squares.
     """
     pose = np.array(pose, dtype=np.float64)
     points_cam = np.asarray(points_cam, dtype=np.float64)
     if iterations <= 0 or len(points_cam) == 0:
         return pose
+    w2 = np.ones(len(points_cam)) if weights is None else np.asarray(weights, np.float64) ** 2
     rotated, tsdf, grad, valid = _residuals(volume, points_cam, pose)
-    reference = int(valid.sum())
-    cost = _cost(tsdf, valid, reference, huber, lost_cost)
+    reference = float(w2[valid].sum())
+    cost = _cost(tsdf, valid, reference, huber, lost_cost, w2)
     lam = damping
     for _ in range(iterations):
         use = valid & (np.abs(tsdf) < 1.0)
@@ -66,7 +72,7 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
             break
         g, r = grad[use], tsdf[use]
         J = np.concatenate([g, np.cross(rotated[use], g)], axis=1)  # d tsdf / d (delta, omega)
-        w = huber / np.maximum(np.abs(r), huber)  # Huber weights: 1 inside the threshold
+        w = w2[use] * huber / np.maximum(np.abs(r), huber)  # Huber weights: 1 inside the threshold
         H = J.T @ (w[:, None] * J)
         b = J.T @ (w * r)
         improved = False
@@ -78,7 +84,7 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
             candidate[:3, :3] = so3_exp(step[3:]) @ pose[:3, :3]
             candidate[:3, 3] = pose[:3, 3] + step[:3]
             c_rotated, c_tsdf, c_grad, c_valid = _residuals(volume, points_cam, candidate)
-            c_cost = _cost(c_tsdf, c_valid, reference, huber, lost_cost)
+            c_cost = _cost(c_tsdf, c_valid, reference, huber, lost_cost, w2)
             if c_cost < cost:
                 improved = True
                 lam = max(lam * 0.3, damping)

@@ -3,7 +3,7 @@
 A particle is the current pose perturbed by one template row scaled per dimension by the search size:
 rows read as ``[tx, ty, tz, qx, qy, qz]``, the translation is added and the rotation (the unit
 quaternion with that vector part) is left-multiplied. Its fitness is the mean |TSDF| (truncation units)
-of the frame's sampled points transformed by it, over the points that land on observed voxels
+of the frame's sampled points transformed by it (a weighted mean when the points carry weights), over the points that land on observed voxels
 (nearest-voxel lookups, or trilinear ones, which the coarse grid's wide voxels need). A particle with no
 such point gets fitness ``inf``, so it can never win.
 """
@@ -27,8 +27,8 @@ def particle_poses(pose: np.ndarray, rows: np.ndarray, search_size: np.ndarray) 
 
 @ti.kernel
 def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types.ndarray(),
-                  rows: ti.types.ndarray(), size: ti.types.ndarray(), fitness: ti.types.ndarray(),
-                  counts: ti.types.ndarray(), interpolate: ti.template()):
+                  rows: ti.types.ndarray(), size: ti.types.ndarray(), weights: ti.types.ndarray(),
+                  fitness: ti.types.ndarray(), counts: ti.types.ndarray(), interpolate: ti.template()):
     R0 = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     t0 = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
     for k in range(rows.shape[0]):  # one thread per particle, a serial loop over the points
@@ -42,6 +42,7 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
         R = dR @ R0
         t = t0 + dt
         total = 0.0
+        wsum = 0.0
         n = 0
         for i in range(points.shape[0]):
             p = R @ ti.Vector([points[i, 0], points[i, 1], points[i, 2]]) + t
@@ -51,14 +52,16 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
             else:
                 ok, value = nearest_tsdf(vol, p)
             if ok:
-                total += ti.abs(value)
+                total += weights[i] * ti.abs(value)
+                wsum += weights[i]
                 n += 1
         counts[k] = n
-        fitness[k] = total / n if n > 0 else ti.math.inf
+        fitness[k] = total / wsum if n > 0 else ti.math.inf
 
 
 def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
-                    search_size: np.ndarray, interpolate: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                    search_size: np.ndarray, interpolate: bool = False,
+                    weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Fitness [N] and counted points [N] of every particle of ``rows`` around camera-to-world ``pose``.
 
     Args:
@@ -68,12 +71,15 @@ def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray,
         rows: [N, 6] template rows (row 0 = the current pose).
         search_size: [6] scale per dimension.
         interpolate: trilinear instead of nearest-voxel lookups.
+        weights: [M] weight of each point in the mean (default: all 1).
     """
     points = np.ascontiguousarray(points_cam, dtype=np.float32)
+    weights = (np.ones(len(points), np.float32) if weights is None
+               else np.ascontiguousarray(weights, dtype=np.float32))
     rows = np.ascontiguousarray(rows, dtype=np.float32)
     fitness = np.empty(len(rows), np.float32)
     counts = np.empty(len(rows), np.int32)
     if len(rows):
         _score_kernel(vol, points.reshape(-1, 3), np.ascontiguousarray(pose, dtype=np.float32), rows,
-                      np.ascontiguousarray(search_size, dtype=np.float32), fitness, counts, interpolate)
+                      np.ascontiguousarray(search_size, dtype=np.float32), weights, fitness, counts, interpolate)
     return fitness, counts

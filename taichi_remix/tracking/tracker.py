@@ -26,7 +26,7 @@ import numpy as np
 from ..config import TrackingConfig
 from ..io.frame import Frame
 from ..volume.sparse import SparseVolume
-from .points import FramePoints, PointFilter
+from .points import FramePoints, PointFilter, point_weights
 from .pst import templates
 from .refine import refine_pose
 from .score import particle_poses, score_particles
@@ -51,10 +51,12 @@ class TrackResult:
 class Tracker:
     """Tracks frames against a volume (the moving volume) with the configured template schedule."""
 
-    def __init__(self, cfg: TrackingConfig, template_cache=None):
+    def __init__(self, cfg: TrackingConfig, template_cache=None,
+                 depth_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)):
         self.cfg = cfg
         self.templates = templates(tuple(cfg.pst_sizes), cfg.templates_per_size, template_cache)
-        self.point_filter = PointFilter(cfg.max_depth, cfg.min_normal_cos, edge_jump=cfg.edge_jump)
+        self.point_filter = PointFilter(cfg.max_depth, cfg.min_normal_cos, depth_sigma=tuple(depth_sigma),
+                                        edge_jump=cfg.edge_jump)
         self.recent_fitness: deque[float] = deque(maxlen=cfg.noise_floor_frames)
         """Final fitness of the last well-tracked frames (the running noise floor)."""
 
@@ -78,11 +80,12 @@ class Tracker:
               coarse: SparseVolume | None = None) -> TrackResult:
         """Estimate the camera-to-world pose of ``frame``, starting from ``init_pose``.
 
-        When ``coarse`` (the coarse grid) is given and the start pose fits the fine volume worse than
-        the coarse-stage threshold, the search first runs ``coarse_iterations`` against the coarse grid,
-        whose wide truncation still sees offsets the fine volume's band cannot; its result is kept only
-        if it fits the fine volume better than the start. A final pose that fits worse than the start
-        gives way to the start. The frame is flagged when it keeps too few valid points or its fitness
+        The search runs against the fine volume and is refined by Gauss-Newton steps. When ``coarse``
+        (the coarse grid) is given and that result still fits worse than the coarse-stage threshold (the
+        fine band lost the frame), the search runs ``coarse_iterations`` against the coarse grid from the
+        start, whose wide truncation still sees offsets the fine band cannot, then the fine search again;
+        the better of the two results is kept. A result that fits worse than the start gives way to the
+        start. The frame is flagged when it keeps too few valid points or its fitness
         exceeds the flag threshold (:meth:`threshold`).
         """
         cfg = self.cfg
@@ -91,23 +94,32 @@ class Tracker:
         check = points.sample(cfg.pixel_strides[-1], 0)
         if len(check) == 0:
             return TrackResult(start, np.inf, 0, np.full(6, cfg.init_search_size), False)
-        start_fit = _fitness(volume, check, start, cfg.lost_point_cost)
-        pose = start
-        coarse_trigger = self.threshold(cfg.coarse_stage_level)
-        if coarse is not None and cfg.coarse_iterations > 0 and not start_fit[0] <= coarse_trigger:
-            moved, _ = self._search(points, coarse, pose, cfg.coarse_init_search_size, cfg.coarse_iterations,
-                                    cfg.coarse_scale_coefficient, interpolate=True)
-            if _fitness(volume, check, moved, cfg.lost_point_cost, start_fit[1])[0] < start_fit[0]:
-                pose = moved
-        pose, size = self._search(points, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
-        pose = refine_pose(volume, check, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost)
+        start_fit = _fitness(volume, check, start)
+        pose, size = self._fine(points, check, volume, start)
         fitness, count = _fitness(volume, check, pose)
-        if _fitness(volume, check, pose, cfg.lost_point_cost, start_fit[1])[0] > start_fit[0]:
+        if coarse is not None and cfg.coarse_iterations > 0 and not fitness <= self.threshold(cfg.coarse_stage_level):
+            # The fine band lost the frame: search the coarse grid from the start, then the fine volume again.
+            moved, _ = self._search(points, coarse, start, cfg.coarse_init_search_size, cfg.coarse_iterations,
+                                    cfg.coarse_scale_coefficient, interpolate=True)
+            moved, moved_size = self._fine(points, check, volume, moved)
+            moved_fit = _fitness(volume, check, moved)
+            if moved_fit[0] < fitness:
+                pose, size, (fitness, count) = moved, moved_size, moved_fit
+        if fitness > start_fit[0]:
             pose, (fitness, count) = start, start_fit
         ok = count >= cfg.min_valid_points and fitness <= self.threshold(cfg.flag_level)
         if ok:
             self.recent_fitness.append(fitness)
         return TrackResult(pose, fitness, count, size, ok)
+
+    def _fine(self, points: FramePoints, check: np.ndarray, volume: SparseVolume,
+              pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The search against the fine volume from ``pose``, then the Gauss-Newton refinement."""
+        cfg = self.cfg
+        pose, size = self._search(points, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
+        pose = refine_pose(volume, check, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost,
+                           weights=point_weights(check[:, 2], self.point_filter))
+        return pose, size
 
     def _search(self, frame_points: FramePoints, volume: SparseVolume, pose: np.ndarray, init_size: float,
                 iterations: int, scale: float, interpolate: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -123,7 +135,8 @@ class Tracker:
             n_particles = cfg.pst_sizes[k % len(cfg.pst_sizes)]
             rows = self.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
             points = frame_points.sample(cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
-            fit, counts = score_particles(volume, points, pose, rows, size, interpolate)
+            fit, counts = score_particles(volume, points, pose, rows, size, interpolate,
+                                          point_weights(points[:, 2], self.point_filter))
             fit = _penalise_lost_points(fit, counts, cfg.lost_point_cost)
             current.append(float(fit[0]))
             if cfg.early_stop and k >= 2 * cycle - 1 and current[k] > (1.0 - cfg.stop_gain) * current[k - cycle]:
@@ -142,16 +155,10 @@ class Tracker:
         return pose, size
 
 
-def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray, lost_cost: float = 0.0,
-             reference: int = 0) -> tuple[float, int]:
-    """Fitness and counted points of ``points`` (camera frame) at ``pose``; with ``lost_cost``, each point
-    counted fewer than ``reference`` adds that many fully truncated ones (to compare two poses)."""
+def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray) -> tuple[float, int]:
+    """Fitness and counted points of ``points`` (camera frame) at ``pose``."""
     fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6))
-    count = int(counts[0])
-    lost = lost_cost * max(reference - count, 0)
-    if count == 0:
-        return np.inf, 0
-    return float((fit[0] * count + lost) / (count + lost)), count
+    return float(fit[0]), int(counts[0])
 
 
 def _penalise_lost_points(fitness: np.ndarray, counts: np.ndarray, lost_cost: float = 1.0) -> np.ndarray:
