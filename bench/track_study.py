@@ -35,6 +35,7 @@ VARIANTS = {
     "edges": ["tracking.edge_jump=0.05"],
     "cut3m": ["tracking.max_depth=3.0"],
     "const-vel": ["tracking.constant_velocity=true"],
+    "noise-w": ["tracking.noise_weights=true"],
 }
 SEQUENCES = ["room:0:kinect:320x240:120", "room:2:kinect:320x240:120", "apartment:0:kinect:320x240:120",
              "apartment:2:kinect:320x240:120", "hall:0:none:320x240:120", "hall:0:kinect:320x240:120",

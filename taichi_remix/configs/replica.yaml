@@ -1,5 +1,9 @@
 # Replica (NICE-SLAM renders): room scale, noise-free depth. Paper appendix: s_i = 0.02, s_c = 0.09, 1 cm.
 inherit_from: full
+# Rendered depth is exact: no cut-off, no noise model.
+sensor:
+  max_depth: 0.0
+  depth_sigma: [0.0, 0.0, 0.0]
 tracking:
   init_search_size: 0.02
   scale_coefficient: 0.09

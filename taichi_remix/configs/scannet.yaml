@@ -1,5 +1,8 @@
 # ScanNet: room scale, noisy depth and motion blur. Paper appendix: s_i = 0.09, s_c = 0.5, 4 cm.
 inherit_from: full
+# Structure sensor: usable to about 6 m.
+sensor:
+  max_depth: 6.0
 tracking:
   init_search_size: 0.09
   scale_coefficient: 0.5
