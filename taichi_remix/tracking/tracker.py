@@ -10,12 +10,14 @@ better than the current pose, and see at least half as many points, form the adv
 When no particle improves, the search size halves (down to its floor), so the next template searches
 closer.
 
-Three departures from the authors' code, each measured (tests/test_tracking_tracker.py and the note of
-issue 4): points a particle loses relative to the current pose count as fully truncated (otherwise
-pushing points behind the surface wins); a few Gauss-Newton steps on the trilinear TSDF finish the
-search (:mod:`.refine`: nearest-voxel scores cannot resolve below half a voxel, and the search's last
-steps jitter with the depth noise); and a start pose that fits badly is first searched against the
-coarse grid, whose 20 cm band still sees offsets beyond the fine volume's 3 cm.
+Departures from the authors' code, each measured (tests/test_tracking_*.py, bench/track_study.py and
+the notes of issues 4 and 14): points a particle loses relative to the current pose count as fully
+truncated (otherwise pushing points behind the surface wins); Levenberg-Marquardt steps on the trilinear
+TSDF finish the search (:mod:`.refine`: nearest-voxel scores cannot resolve below half a voxel, and the
+search's last steps jitter with the depth noise); a frame the fine band lost is searched again from its
+start against the coarse grid, whose 20 cm band still sees offsets beyond the fine volume's 3 cm; the
+flag and coarse-stage thresholds follow the running noise floor instead of a fixed 0.5; and a result
+worse than the start keeps the start.
 """
 
 from collections import deque
@@ -114,7 +116,7 @@ class Tracker:
 
     def _fine(self, points: FramePoints, check: np.ndarray, volume: SparseVolume,
               pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The search against the fine volume from ``pose``, then the Gauss-Newton refinement."""
+        """The search against the fine volume from ``pose``, then the Gauss-Newton refinement on ``check``."""
         cfg = self.cfg
         pose, size = self._search(points, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
         pose = refine_pose(volume, check, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost,
