@@ -62,8 +62,8 @@ def test_a_full_volume_stops_with_a_message_instead_of_crashing():
     from taichi_remix.volume.sparse import SparseVolume, VolumeFull
 
     vol = SparseVolume(0.02, 0.06, extent=(20.0,) * 3, with_color=True)
-    assert vol.capacity == int(0.8 * (2 << 30) / (512 * 24))
+    assert vol.capacity == int(0.5 * (2 << 30) / (512 * 24))
     depth = plane_depth(SMALL, np.eye(4), [0, 0, 1], 1.0)
     vol.capacity = 3
-    with pytest.raises(VolumeFull, match="Taichi sparse tree"):
+    with pytest.raises(VolumeFull, match="Taichi crashes past 2 GiB"):
         vol.integrate(depth, colour_image(SMALL), SMALL, np.eye(4))

@@ -27,7 +27,10 @@ BEHIND_BAND = 2.0
 
 # Taichi 1.7.4 on the CPU segfaults once one pointer tree's cells hold about 2 GiB (measured: 165k colour
 # blocks of 12 KiB, 480k geometry blocks of 4 KiB); a volume stops short of it with VolumeFull instead.
+# Blocks are allocated while a frame is fused, so the check after each frame keeps half the tree free:
+# a frame whose pose ran away touched 25k new blocks at 320x240 and would cross a 90 % mark.
 TREE_BYTES = 2 << 30
+USABLE_FRACTION = 0.5
 
 
 class VolumeFull(UserError):
@@ -123,7 +126,7 @@ class SparseVolume:
         self._frame_id = 0
         self._last_touched = 0
         self._voxel_bytes = 8 + (16 if with_color else 0)
-        self.capacity = int(0.8 * TREE_BYTES / (BLOCK_VOXELS * self._voxel_bytes))
+        self.capacity = int(USABLE_FRACTION * TREE_BYTES / (BLOCK_VOXELS * self._voxel_bytes))
         """Blocks this volume may allocate (Taichi crashes beyond TREE_BYTES in one sparse tree)."""
         self._allocated = 0
 
@@ -191,8 +194,8 @@ class SparseVolume:
             self._allocated = int(self._count_blocks())
             if self._allocated > self.capacity:
                 raise VolumeFull(f"the {self.voxel_size * 100:g} cm volume holds {self._allocated} blocks, more "
-                                 f"than the {self.capacity} a Taichi sparse tree can address (2 GiB); use "
-                                 "larger voxels or a smaller sensor.max_depth")
+                                 f"than the {self.capacity} it may (Taichi crashes past 2 GiB in one sparse "
+                                 "tree); use larger voxels or a smaller sensor.max_depth")
         if self.with_color:
             self._update_voxels(depth, rgb, pose32, *k, n, float(sign))
         else:
