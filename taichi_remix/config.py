@@ -57,9 +57,12 @@ class TrackingConfig:
     """Skip pixels on depth edges: a neighbour 2 px away differs by more than this fraction of the
     depth per pixel (inf = keep them)."""
     noise_weights: bool = False
-    """Weight each tracked point by 1 / sigma(z) of ``sensor.depth_sigma`` (near points count more)."""
+    """Weight each tracked point by 1 / sigma(z) of ``sensor.depth_sigma`` (near points count more). Off:
+    it wins on the deep hall (13.5 -> 3.6 cm) but lost the camera after a 20-frame gap of missing depth."""
     lost_point_cost: float = 1.0
-    """A point a candidate pose moves off the observed voxels counts as this many fully truncated ones."""
+    """A point a candidate pose moves off the observed voxels counts as this many fully truncated ones.
+    1 lags behind the motion by about 6 % (new content is unobserved at the true pose); 0 let a search
+    from 5 cm off push the frame off the map (tests/test_tracking_tracker.py)."""
     min_valid_points: int = 50
     """A frame with fewer valid sampled depth points than this is flagged as untracked."""
     initial_noise_floor: float = 0.3

@@ -83,10 +83,10 @@ class Tracker:
         """Estimate the camera-to-world pose of ``frame``, starting from ``init_pose``.
 
         The search runs against the fine volume and is refined by Gauss-Newton steps. When ``coarse``
-        (the coarse grid) is given and that result still fits worse than the coarse-stage threshold (the
-        fine band lost the frame), the search runs ``coarse_iterations`` against the coarse grid from the
-        start, whose wide truncation still sees offsets the fine band cannot, then the fine search again;
-        the better of the two results is kept. A result that fits worse than the start gives way to the
+        (the coarse grid) is given and the start or that result fits worse than the coarse-stage
+        threshold, the search also runs ``coarse_iterations`` against the coarse grid from the start,
+        whose wide truncation still sees offsets the fine band cannot, then the fine search again; the
+        better of the two results is kept. A result that fits worse than the start gives way to the
         start. The frame is flagged when it keeps too few valid points or its fitness
         exceeds the flag threshold (:meth:`threshold`).
         """
@@ -99,8 +99,10 @@ class Tracker:
         start_fit = _fitness(volume, check, start)
         pose, size = self._fine(points, check, volume, start)
         fitness, count = _fitness(volume, check, pose)
-        if coarse is not None and cfg.coarse_iterations > 0 and not fitness <= self.threshold(cfg.coarse_stage_level):
-            # The fine band lost the frame: search the coarse grid from the start, then the fine volume again.
+        trigger = self.threshold(cfg.coarse_stage_level)
+        if coarse is not None and cfg.coarse_iterations > 0 and not max(start_fit[0], fitness) <= trigger:
+            # The start or the result fits badly: search the coarse grid from the start, then the fine volume
+            # again, and keep the better result (a coarse result taken unseen pulled fast frames 5-7 cm off).
             moved, _ = self._search(points, coarse, start, cfg.coarse_init_search_size, cfg.coarse_iterations,
                                     cfg.coarse_scale_coefficient, interpolate=True)
             moved, moved_size = self._fine(points, check, volume, moved)
