@@ -46,8 +46,8 @@ def trackable(depth: np.ndarray, intr: Intrinsics, f: PointFilter) -> np.ndarray
         ok &= depth <= f.max_depth
     step = max(1, round(f.normal_step * intr.width / 640))
     h, w = depth.shape
-    if h <= 2 * step or w <= 2 * step:
-        return ok
+    if (not np.isfinite(f.edge_jump) and f.min_normal_cos <= 0) or h <= 2 * step or w <= 2 * step:
+        return ok  # no filter needs the neighbours (the default): skip the per-frame work
     pad = np.pad(depth, step, mode="constant")
     around = [pad[step:-step, :-2 * step], pad[step:-step, 2 * step:], pad[:-2 * step, step:-step],
               pad[2 * step:, step:-step]]

@@ -2,10 +2,10 @@
 
 A particle is the current pose perturbed by one template row scaled per dimension by the search size:
 rows read as ``[tx, ty, tz, qx, qy, qz]``, the translation is added and the rotation (the unit
-quaternion with that vector part) is left-multiplied. Its fitness is the mean |TSDF| (truncation units)
-of the frame's sampled points transformed by it (a weighted mean when the points carry weights), over the points that land on observed voxels
-(nearest-voxel lookups, or trilinear ones, which the coarse grid's wide voxels need). A particle with no
-such point gets fitness ``inf``, so it can never win.
+quaternion with that vector part) is left-multiplied. Its fitness is the mean |TSDF| (truncation units;
+weighted when the points carry weights) of the frame's sampled points transformed by it, over the points
+that land on observed voxels (nearest-voxel lookups, or trilinear ones, which the coarse grid's wide
+voxels need). A particle with no such point gets fitness ``inf``, so it can never win.
 """
 
 import numpy as np

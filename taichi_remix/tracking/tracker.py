@@ -14,8 +14,9 @@ Departures from the authors' code, each measured (tests/test_tracking_*.py, benc
 the notes of issues 4 and 14): points a particle loses relative to the current pose count as fully
 truncated (otherwise pushing points behind the surface wins); Levenberg-Marquardt steps on the trilinear
 TSDF finish the search (:mod:`.refine`: nearest-voxel scores cannot resolve below half a voxel, and the
-search's last steps jitter with the depth noise); a frame the fine band lost is searched again from its
-start against the coarse grid, whose 20 cm band still sees offsets beyond the fine volume's 3 cm; the
+search's last steps jitter with the depth noise); a frame whose start or result fits badly is searched
+again from its start against the coarse grid, whose 20 cm band still sees offsets beyond the fine
+volume's 3 cm, and only a better result is kept; the
 flag and coarse-stage thresholds follow the running noise floor instead of a fixed 0.5; and a result
 worse than the start keeps the start.
 """
