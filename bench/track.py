@@ -141,6 +141,13 @@ def run_open3d(args, cfg, seq) -> dict:
         stamps.append(frame.timestamp)
         poses.append(pose.copy())
         progress("Open3D", i, len(seq), track[-1] if track else 0.0)
+    if args.mesh:  # the model's mesh, for bench/online.py's evaluation (not timed)
+        import trimesh
+
+        mesh = model.voxel_grid.extract_triangle_mesh().to_legacy()
+        colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).astype(np.uint8)
+        trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), vertex_colors=colors,
+                        process=False).export(args.mesh)
     return {"stamps": stamps, "poses": np.array(poses), "track_ms": track, "total_ms": total,
             "failures": failures, "errors": errors, "rss_start_mib": rss_start,
             "fitness_median": float(np.median(fitness)) if fitness else None,
@@ -237,6 +244,7 @@ def main() -> None:
     parser.add_argument("--json", help="write every figure (and per-frame times) to this JSON file")
     parser.add_argument("--out", help="folder for the trajectories (default: a new temporary folder)")
     parser.add_argument("--worker", choices=["taichi", "open3d"], help=argparse.SUPPRESS)
+    parser.add_argument("--mesh", help=argparse.SUPPRESS)  # the Open3D worker writes its mesh there
     args = parser.parse_args()
     if args.worker:
         worker(args)

@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING, Any
 import click
 from click.core import ParameterSource
 
+from taichi_remix.profiling import PROFILE, section
+
 from .options import config_options, open_from_options, sequence_options
 
 if TYPE_CHECKING:
@@ -61,17 +63,21 @@ class _Run:
                    "and the pictures.")
 @click.option("--gt-mesh", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Ground-truth mesh or point cloud for the evaluation (default: SEQ/gt_mesh.ply).")
+@click.option("--profile", is_flag=True,
+              help="Print where the run's time went (tracking, fusion, mapping, BA, by stage); "
+                   "profile.csv holds the same table in every run.")
 @sequence_options
 @config_options
 @click.pass_context
 def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, residual: str | None,
-         ba: str | None, resume: Path | None, evaluate: bool, gt_mesh: Path | None, preset: str | None,
+         ba: str | None, resume: Path | None, evaluate: bool, gt_mesh: Path | None, profile: bool, preset: str | None,
          config_file: str | None, overrides: tuple[str, ...], **seq_options) -> None:
     """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame, after
     bundle adjustment), traj_frontend.txt (the poses as tracked), mesh.ply (the mixed field; with
     --residual off the fine TSDF volume), mesh_coarse.ply (the coarse grid), config.yaml, run.json (what
     the run read), tracking.csv (per-frame fitness, valid points, flags, final search size), timings.csv
-    and, with the residual, mapping.csv (milliseconds and losses of every mapping and BA step) and
+    profile.csv (the time of every stage, see --profile) and, with the residual, mapping.csv
+    (milliseconds and losses of every mapping and BA step) and
     checkpoint/residual.pt (network, optimiser and pose-model state); then evaluates it like
     ``taichi-remix eval``: metrics.json (with timing and peak memory), trajectory.png, mesh_error.ply,
     views/.
@@ -95,10 +101,27 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
         if given:
             raise click.UsageError(f"--resume continues the run with its own settings; drop {', '.join(given)}")
         run = _resumed_run(ctx, resume, seq)
+    PROFILE.reset()
     if not _stream(run):
         _write_partial(run)
         sys.exit(130)
     _write_outputs(run, evaluate, gt_mesh)
+    from taichi_remix.io.atomic import write_text_atomic
+
+    write_text_atomic(run.folder / "profile.csv", PROFILE.csv())  # now with the mesh and the evaluation
+    if profile:
+        click.echo(f"where the time went ({run.recon.next_frame} frames; the mapping worker's sections overlap "
+                   f"the frontend's):\n{PROFILE.table(run.recon.next_frame)}")
+
+
+def default_preset(arch: str) -> str:
+    """The preset of a run that names neither --preset nor --config: lite on the CPU, full on a GPU.
+
+    On 2 CPU cores the README's 60-frame room took 173 s with full and 102 s with lite, with the same
+    mixed mesh (F1 0.899 against 0.898) and ATE (0.06 cm); full's extra mapping steps pay off where
+    they are cheap.
+    """
+    return "lite" if arch == "cpu" else "full"
 
 
 def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: str | None, ba: str | None,
@@ -115,8 +138,11 @@ def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, residu
         raise UserError("--poses gt needs ground-truth poses, and this sequence has none", path=seq)
     config_name = config_file or dataset_config_for(sequence.layout, sequence.path)
     flags = ([f"residual.enabled={residual == 'on'}"] if residual else []) + ([f"ba.mode={ba}"] if ba else [])
-    cfg = load_config(preset, config_name, [*overrides, *flags])
+    cfg = load_config(preset, config_name, [*overrides, *flags])  # mistakes fail before Taichi starts
     backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
+    if preset is None and config_file is None:
+        preset = default_preset(backend.arch)
+        cfg = load_config(preset, config_name, [*overrides, *flags])
     folder = make_run_dir(out)
     write_record(folder, seq, seq_options, command="fuse", poses=poses, preset=preset, config=config_name,
                  overrides=[*overrides, *flags])
@@ -216,8 +242,24 @@ def _stream(run: _Run) -> bool:
                 status["untracked"] = f"{flagged} untracked" if flagged else ""
             bar.set_postfix_str(", ".join(v for v in status.values() if v), refresh=False)
 
+        final = []  # the final pass's own bar, once it starts
+
+        def on_backend(activity):
+            if activity is not None and activity.label == "final pass":
+                if not final:
+                    bar.close()
+                    final.append(tqdm(total=activity.total, unit="step", desc="final mapping pass", file=sys.stderr,
+                                      leave=False, mininterval=0.5))
+                final[0].update(activity.done - final[0].n)
+                if activity.done == activity.total:
+                    final[0].close()
+                return
+            status["backend"] = f"waiting for {activity}" if activity is not None else ""
+            bar.set_postfix_str(", ".join(v for v in status.values() if v))
+
         frames = (sequence[i] for i in range(first, len(sequence)))
-        return recon.run(frames, progress, checkpoint=run.folder / CHECKPOINT, should_stop=should_stop)
+        return recon.run(frames, progress, checkpoint=run.folder / CHECKPOINT, should_stop=should_stop,
+                         on_backend=on_backend)
 
 
 def _write_trajectories(run: _Run) -> None:
@@ -228,6 +270,7 @@ def _write_trajectories(run: _Run) -> None:
     write_tum(run.folder / "traj.txt", recon.timestamps, recon.poses)
     write_tum(run.folder / "traj_frontend.txt", recon.timestamps, recon.frontend_poses)
     write_text_atomic(run.folder / "timings.csv", recon.frontend.fusion.timings_csv())
+    write_text_atomic(run.folder / "profile.csv", PROFILE.csv())
     if run.poses == "tracked":
         write_text_atomic(run.folder / "tracking.csv", recon.frontend.tracking_csv())
 
@@ -255,7 +298,8 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
     if mapping is not None and mapping.field is not None:
         from taichi_remix.mapping.mesh import mixed_mesh
 
-        fine = mixed_mesh(mapping.field)
+        with section("mesh"):
+            fine = mixed_mesh(mapping.field)
         mapping.save(folder / RESIDUAL_STATE)
         write_text_atomic(folder / "mapping.csv", mapping.csv())
         click.echo(f"mapping: {mapping.steps('map')} steps, median {mapping.ms_per_step('map'):.0f} ms/step, "
@@ -264,7 +308,8 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
                    f"{mapping.ms_per_step('ba'):.0f} ms/step, {mapping.refused} keyframe re-fusions"
                    + (f"; worker overlap {100 * recon.overlap:.0f} %" if recon.threaded else ""))
     elif fusion.fine is not None:
-        fine = extract_mesh(fusion.fine)
+        with section("mesh"):
+            fine = extract_mesh(fusion.fine)
     else:
         warn("the mixed field never started (no keyframe was mapped): mesh.ply is the coarse grid's mesh")
         fine = extract_mesh(fusion.coarse.volume)
@@ -283,7 +328,8 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
     elif flagged:
         warn(f"{len(flagged)} frame(s) without a ground-truth pose were not fused (first: frame {flagged[0]})")
     if evaluate:
-        metrics = evaluate_run(folder, run.sequence, ground_truth_mesh(run.sequence_path, gt_mesh), run_info=info)
+        with section("evaluation"):
+            metrics = evaluate_run(folder, run.sequence, ground_truth_mesh(run.sequence_path, gt_mesh), run_info=info)
         click.echo(summary(metrics))
     else:
         write_text_atomic(folder / "metrics.json", json.dumps({"run": info}, indent=2) + "\n")
@@ -297,7 +343,7 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
             except ValueError as e:
                 notice(f"no ATE ({e})")
     click.echo(f"wrote {folder}: traj.txt, traj_frontend.txt, mesh.ply ({len(fine.faces)} faces), mesh_coarse.ply "
-               f"({len(coarse.faces)} faces), config.yaml, run.json, metrics.json, timings.csv"
+               f"({len(coarse.faces)} faces), config.yaml, run.json, metrics.json, timings.csv, profile.csv"
                + (", tracking.csv" if tracking else "")
                + (f", mapping.csv, {RESIDUAL_STATE}" if mapping is not None and mapping.mapper else "")
                + (", trajectory.png, mesh_error.ply, views/" if evaluate else ""))

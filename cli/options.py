@@ -63,7 +63,8 @@ def config_options(f: Callable[..., Any]) -> Callable[..., Any]:
     """--preset, --config, --set."""
     options = [
         click.option("--preset", type=click.Choice(["full", "lite"]), default=None,
-                     help="Preset beneath the config file (default: the one it inherits from, else full)."),
+                     help="Preset beneath the config file (default: the one it inherits from; for fuse with "
+                          "neither --preset nor --config: lite on the CPU, full on a GPU)."),
         click.option("--config", "config_file", default=None, metavar="NAME|FILE",
                      help="A packaged config (replica, tum, scannet, 3dmatch, building, synthetic) or a YAML "
                           "file (default for fuse: the one for the sequence's layout)."),

@@ -1,5 +1,7 @@
 """Input encodings of the residual field: a multiresolution hash grid and the OneBlob encoding."""
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
@@ -131,6 +133,12 @@ class _HashInterp(torch.autograd.Function):
         return (grad_points.t() if need_points else None), grad_table, None
 
 
+def hash_interp(points: Tensor, table: Tensor, inv_cells: tuple[float, ...]) -> Tensor:
+    """Features [N, L * F] of points [N, 3] from level tables [L, T, F] with cell edges ``1 / inv_cells``
+    (the reference implementation; the engine has a faster Taichi one with the same signature)."""
+    return _HashInterp.apply(points, table, inv_cells)
+
+
 class HashGrid(torch.nn.Module):
     """Multiresolution hash encoding (instant-NGP) over unbounded world coordinates.
 
@@ -148,6 +156,7 @@ class HashGrid(torch.nn.Module):
         base_resolution: cells of the coarsest level along ``bound_size``.
         finest_cell: cell edge in metres of the finest level.
         log2_table_size: log2 of the table entries per level.
+        interp: the lookup, ``(points, table, inv_cells) -> features`` (default `hash_interp`).
     """
 
     def __init__(
@@ -158,8 +167,10 @@ class HashGrid(torch.nn.Module):
         base_resolution: int = 16,
         finest_cell: float = 0.02,
         log2_table_size: int = 16,
+        interp: Callable[[Tensor, Tensor, tuple[float, ...]], Tensor] = hash_interp,
     ) -> None:
         super().__init__()
+        self.interp = interp
         if not 1 <= log2_table_size <= 30:
             raise ValueError(f"log2_table_size must be in [1, 30], got {log2_table_size}")
         self.cell_sizes = level_cell_sizes(bound_size, levels, base_resolution, finest_cell)
@@ -184,7 +195,7 @@ class HashGrid(torch.nn.Module):
         if points.dim() != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be [N, 3], got {list(points.shape)}")
         points = points.to(self.table.dtype)
-        return _HashInterp.apply(points, self.table, tuple(1.0 / c for c in self.cell_sizes))
+        return self.interp(points, self.table, tuple(1.0 / c for c in self.cell_sizes))
 
     def smoothness_loss(self, origin: Tensor, size: int = 32, spacing: float = 0.1) -> Tensor:
         """Hash smoothness L_smo: squared feature differences between lattice neighbours.

@@ -155,6 +155,8 @@ class ResidualConfig:
     """Geometry features passed from the SDF decoder to the colour decoder."""
     color_hidden: int = 32
     """Hidden width of the colour decoder."""
+    hash_kernel: Literal["taichi", "torch"] = "taichi"
+    """The hash-grid lookup: Taichi kernels (2-3x faster on the CPU) or the PyTorch reference."""
 
 
 @dataclass

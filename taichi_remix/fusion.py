@@ -14,6 +14,7 @@ import numpy as np
 
 from .config import Config
 from .io.frame import Frame
+from .profiling import section
 from .volume.coarse import CoarseGrid
 from .volume.sparse import SparseVolume
 
@@ -53,11 +54,13 @@ class KnownPoseFusion:
         ``coarse_pose`` when given: the pose carried by bundle adjustment's latest correction)."""
         t0 = time.perf_counter()
         if self.fine is not None:
-            self.fine.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
+            with section("fine volume"):
+                self.fine.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
         t1 = time.perf_counter()
         if frame.index % self.keyframe_every == 0:
-            self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics,
-                                  pose if coarse_pose is None else coarse_pose)
+            with section("coarse grid"):
+                self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics,
+                                      pose if coarse_pose is None else coarse_pose)
         t2 = time.perf_counter()
         self.timings.append(FrameTiming(frame.index, frame.timestamp, 1e3 * (t1 - t0), 1e3 * (t2 - t1)))
 

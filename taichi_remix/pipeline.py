@@ -22,6 +22,7 @@ from .config import Config
 from .fusion import KnownPoseFusion
 from .geometry import interpolate_pose, invert
 from .io.frame import Frame
+from .profiling import section
 from .tracking.tracker import Tracker
 from .volume.moving import MovingVolume
 
@@ -86,7 +87,8 @@ class ExplicitPipeline:
                                    0.0)
         else:
             init = self._initial_pose()
-            result = self.tracker.track(frame, self.moving, init, coarse=self.fusion.coarse.volume)
+            with section("tracking"):
+                result = self.tracker.track(frame, self.moving, init, coarse=self.fusion.coarse.volume)
             pose = result.pose if result.ok else self.good_poses[-1]
             tracked = TrackedFrame(frame.index, frame.timestamp, pose, result.fitness, result.valid_points,
                                    result.ok, 1e3 * (time.perf_counter() - t0), float(result.search_size.max()))
@@ -94,9 +96,11 @@ class ExplicitPipeline:
             if self.lost_since is not None:
                 self._fill_gap(tracked)
             self.good_poses.append(pose)
-            self.moving.follow(pose[:3, 3])
-            self.moving.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
-            self.fusion.add(frame, pose, self.coarse_correction @ pose)
+            with section("fusion"):
+                with section("moving volume"):
+                    self.moving.follow(pose[:3, 3])
+                    self.moving.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
+                self.fusion.add(frame, pose, self.coarse_correction @ pose)
         self.frames.append(tracked)
         return tracked
 

@@ -20,6 +20,8 @@ from :attr:`Reconstruction.next_frame` as if it had never stopped (when determin
 rounding; torch's CPU kernels are not always bitwise reproducible across processes).
 """
 
+from __future__ import annotations
+
 import contextlib
 import os
 import queue
@@ -28,6 +30,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -37,6 +40,9 @@ from .config import Config
 from .io.atomic import atomic_path
 from .io.frame import Frame
 from .pipeline import ExplicitPipeline, TrackedFrame
+
+if TYPE_CHECKING:
+    from .mapping.online import Activity
 
 
 @dataclass(frozen=True)
@@ -79,6 +85,8 @@ class Reconstruction:
         """Seconds from the first frame to the end of :meth:`finish`."""
         self._t0: float | None = None
         self._finished = False
+        self.on_backend: Callable[[Activity | None], None] | None = None
+        """The ``on_backend`` of the :meth:`run` in progress."""
 
     def process(self, frame: Frame) -> Progress:
         """Track (or place) and fuse one frame, then hand it to the backend."""
@@ -97,13 +105,14 @@ class Reconstruction:
             if self.threaded:
                 if self._worker is None:
                     self._worker = _Worker(self.backend, self.cfg.system.max_lead_frames)
-                losses = self._worker.submit(frame, tracked.pose, map_pose)
+                losses = self._worker.submit(frame, tracked.pose, map_pose, self.on_backend)
             else:
                 losses = self.backend.on_frame(frame, tracked.pose, map_pose)
         return Progress(tracked, frame, losses)
 
     def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None,
-            checkpoint: str | os.PathLike | None = None, should_stop: Callable[[], bool] | None = None) -> bool:
+            checkpoint: str | os.PathLike | None = None, should_stop: Callable[[], bool] | None = None,
+            on_backend: Callable[[Activity | None], None] | None = None) -> bool:
         """Process every frame (calling ``progress`` after each), then :meth:`finish`.
 
         Args:
@@ -111,12 +120,15 @@ class Reconstruction:
                 (``checkpoint_every * mapping.keyframe_every`` frames), and when stopped early.
             should_stop: asked after each frame; True stops the run there (after a checkpoint), without
                 the final mapping pass.
+            on_backend: told what the backend is doing (:attr:`OnlineMap.activity`) every
+                :data:`WAIT_REPORT_S` while the frontend waits for it, and before each final-pass step.
 
         Returns:
             False when ``should_stop`` stopped the run, else True. On an error the worker is stopped
             without the final mapping pass and the error propagates.
         """
         every = self.cfg.system.checkpoint_every * self.cfg.mapping.keyframe_every if checkpoint else 0
+        self.on_backend = on_backend
         try:
             for frame in frames:
                 report = self.process(frame)
@@ -132,7 +144,9 @@ class Reconstruction:
         except BaseException:
             self.stop()
             raise
-        self.finish()
+        finally:
+            self.on_backend = None
+        self.finish(on_backend)
         return True
 
     @property
@@ -143,7 +157,7 @@ class Reconstruction:
     def checkpoint(self, path: str | os.PathLike) -> Path:
         """Write the whole run state to ``path`` atomically (after the worker has caught up)."""
         if self._worker is not None:
-            self._worker.drain()
+            self._worker.drain(self.on_backend)
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         with TAICHI_LOCK, atomic_path(path) as tmp:
             torch.save({"version": CHECKPOINT_VERSION, "reconstruction": self}, tmp)
@@ -165,6 +179,7 @@ class Reconstruction:
     def __getstate__(self) -> dict:
         state = dict(vars(self))
         state["_worker"] = None
+        state["on_backend"] = None
         state["_t0"] = None
         state["_elapsed"] = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
         return state
@@ -182,15 +197,16 @@ class Reconstruction:
             with contextlib.suppress(BaseException):
                 worker.close()
 
-    def finish(self) -> None:
+    def finish(self, on_backend: Callable[[Activity | None], None] | None = None) -> None:
         """Wait for the backend to take in every submitted frame (re-raising a worker failure), then run
-        its final mapping steps (:meth:`~taichi_remix.mapping.online.OnlineMap.finish`)."""
+        its final mapping steps (:meth:`~taichi_remix.mapping.online.OnlineMap.finish`); ``on_backend``
+        as in :meth:`run`."""
         if self._worker is not None:
             worker, self._worker = self._worker, None
-            worker.close()
+            worker.close(on_backend)
         if self.backend is not None and not self._finished:
             self._finished = True
-            self.backend.finish()
+            self.backend.finish(on_backend)
         if self._t0 is not None:
             self.wall_s = time.perf_counter() - self._t0
 
@@ -223,11 +239,17 @@ class Reconstruction:
         return float(np.clip((self.frontend_s + self.backend.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+
+WAIT_REPORT_S = 0.5
+"""Seconds between reports of what the backend does while the frontend waits for it."""
 
 
 class _Worker:
-    """The backend in a thread: frames in through a queue, the frontend held back to a bounded lead."""
+    """The backend in a thread: frames in through a queue, the frontend held back to a bounded lead.
+
+    While the frontend waits for it, the backend may use every torch thread (``backend.frontend_idle``).
+    """
 
     def __init__(self, backend, max_lead: int):
         self.backend = backend
@@ -262,27 +284,44 @@ class _Worker:
         if self.error is not None:
             raise self.error
 
-    def submit(self, frame: Frame, pose: np.ndarray, map_pose: np.ndarray) -> dict[str, float] | None:
+    def _wait(self, ready: Callable[[], bool], on_backend: Callable[[Activity | None], None] | None) -> None:
+        """Block (holding ``cond``) until ``ready()``, telling ``on_backend`` what the backend does meanwhile."""
+        if ready():
+            return
+        self.backend.frontend_idle = True
+        try:
+            while not self.cond.wait_for(ready, timeout=WAIT_REPORT_S):
+                if on_backend is not None:
+                    on_backend(self.backend.activity)
+        finally:
+            self.backend.frontend_idle = False
+            if on_backend is not None:
+                on_backend(None)
+
+    def submit(self, frame: Frame, pose: np.ndarray, map_pose: np.ndarray,
+               on_backend: Callable[[Activity | None], None] | None = None) -> dict[str, float] | None:
         """Queue a frame; block while the oldest unfinished frame is ``max_lead`` frames behind it.
         Returns the losses the worker reported since the last call."""
         self._raise()
         with self.cond:
             self.pending.append(frame.index)
             self.jobs.put((frame, pose, map_pose))
-            self.cond.wait_for(lambda: not self.pending or frame.index - self.pending[0] < self.max_lead
-                               or self.error is not None)
+            self._wait(lambda: not self.pending or frame.index - self.pending[0] < self.max_lead
+                       or self.error is not None, on_backend)
         self._raise()
         losses, self.last = self.last, None
         return losses
 
-    def drain(self) -> None:
+    def drain(self, on_backend: Callable[[Activity | None], None] | None = None) -> None:
         """Wait until the worker has finished every submitted frame (re-raising its failure)."""
         with self.cond:
-            self.cond.wait_for(lambda: not self.pending or self.error is not None)
+            self._wait(lambda: not self.pending or self.error is not None, on_backend)
         self._raise()
 
-    def close(self) -> None:
+    def close(self, on_backend: Callable[[Activity | None], None] | None = None) -> None:
         """Drain the queue and stop the thread."""
+        with self.cond:
+            self._wait(lambda: not self.pending or self.error is not None, on_backend)
         self.jobs.put(None)
         self.thread.join()
         self._raise()

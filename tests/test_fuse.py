@@ -42,8 +42,9 @@ def test_run_folder_holds_meshes_config_and_timings(fused):
         assert (run / name).is_file(), name
     cfg = load_config(config=run / "config.yaml")
     assert cfg.moving_volume.voxel_size == VOXEL
-    assert cfg == load_config(config="synthetic", overrides=[f"moving_volume.voxel_size={VOXEL}",
-                                                             "residual.enabled=false"])
+    # --arch cpu with neither --preset nor --config: the lite preset beneath the sequence's config
+    assert cfg == load_config(preset="lite", config="synthetic",
+                              overrides=[f"moving_volume.voxel_size={VOXEL}", "residual.enabled=false"])
     assert len((run / "timings.csv").read_text().splitlines()) == 21
     assert "fused 20 frames" in result.stdout
     mesh = trimesh.load(run / "mesh.ply", process=False)

@@ -19,9 +19,10 @@ def test_residual_run_writes_the_mixed_mesh_and_a_checkpoint(tmp_path, taichi_ba
     seq = generate(tmp_path / "seq", frames=10, width=160, height=120)
     run = tmp_path / "run"
     result = CliRunner().invoke(cli, ["--arch", "cpu", "fuse", str(seq), "--poses", poses, "--residual", "on",
-                                      "--out", str(run), *SMALL_MAPPING, *SMALL_SEARCH], catch_exceptions=False)
+                                      "--preset", "full", "--out", str(run), *SMALL_MAPPING, *SMALL_SEARCH],
+                                catch_exceptions=False)
     assert result.exit_code == 0, result.output + result.stderr
-    # warm-up on frame 0, then 2 mapping and 5 BA steps at frame 5 (frames 0-9, map_every 5), 3 at the end
+    # the full preset's schedule: warm-up on frame 0, then 2 mapping and 5 BA steps at frame 5 (frames 0-9, map_every 5), 3 at the end
     assert "mapping: 8 steps" in result.stdout and "then 3 final steps" in result.stdout
     assert "BA (rba): 5 steps" in result.stdout
     for name in ("mesh.ply", "mesh_coarse.ply", "traj.txt", "traj_frontend.txt", "config.yaml", "timings.csv",

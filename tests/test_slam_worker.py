@@ -74,3 +74,38 @@ def test_a_failing_frame_source_stops_the_worker_without_the_final_pass():
     with pytest.raises(OSError, match="disk gone"):
         recon.run(frames())
     assert recon._worker is None and not recon.backend.finished
+
+
+def test_while_the_frontend_waits_the_backend_may_use_every_thread_and_says_what_it_does():
+    from taichi_remix.mapping.online import Activity
+
+    class WarmingBackend:
+        """The first frame's warm-up takes 1.2 s, in steps the frontend hears about."""
+
+        frontend_idle = False
+        activity = None
+
+        def __init__(self):
+            self.idle_seen: list[bool] = []
+
+        def on_frame(self, frame, pose, map_pose):
+            steps = 12 if frame.index == 0 else 0
+            for k in range(steps):
+                self.activity = Activity("warm-up", k, steps)
+                self.idle_seen.append(self.frontend_idle)
+                time.sleep(0.1)
+            self.activity = None
+            return None
+
+    backend = WarmingBackend()
+    worker = _Worker(backend, max_lead=2)
+    heard = []
+    for i in range(3):
+        worker.submit(_frame(i), np.eye(4), np.eye(4), heard.append)
+        time.sleep(0.25)  # the frontend tracks a frame; the third submit then waits for the warm-up
+    worker.close(heard.append)
+    said = [str(a) for a in heard if a is not None]
+    assert said and all(s.startswith("warm-up ") and s.endswith("/12") for s in said)
+    assert heard[-1] is None  # the wait ended
+    assert any(backend.idle_seen) and not backend.idle_seen[0]  # all threads only once the frontend waited
+    assert backend.frontend_idle is False

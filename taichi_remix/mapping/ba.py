@@ -30,6 +30,7 @@ from ..config import Config
 from ..nn.lie import pose_matrix, so3_log
 from ..nn.mapper import mapping_loss
 from ..nn.pose_mlp import FreePoses, PoseMLP
+from ..profiling import section
 from .field import MixedField, torch_threads
 from .keyframes import KeyframeDatabase, to_world
 
@@ -143,19 +144,22 @@ class BundleAdjuster:
         m = self.cfg.mapping
         t0 = time.perf_counter()
         k_amp = float(self.cfg.ba.amplification)
-        with torch_threads(self.threads), frozen(self.field.network):
+        with section("ba"), torch_threads(self.threads), frozen(self.field.network):
             self.optimizer.zero_grad(set_to_none=True)
             dirs, depth, rgb, kf = self.keyframes.sample_camera(m.rays_per_step, self.generator)
             origins, world = to_world(self._poses()[kf], dirs)
             weights = {"w_rgb": m.w_rgb, "w_depth": m.w_depth, "w_sdf": m.w_sdf, "w_fs": m.w_fs,
                        "w_smooth": 0.0}
-            terms = mapping_loss(lambda p: self.field(p, amplification=k_amp), origins.contiguous(),
-                                 world.contiguous(), depth, rgb, trunc=self.field.trunc,
-                                 surface_samples=m.surface_samples, uniform_samples=m.uniform_samples,
-                                 range_d=m.range_d, near=m.near, far=m.far, weights=weights,
-                                 generator=self.generator, free_space_one_sided=k_amp > 1)
-            terms["total"].backward()
-            self.optimizer.step()
+            with section("forward"):
+                terms = mapping_loss(lambda p: self.field(p, amplification=k_amp), origins.contiguous(),
+                                     world.contiguous(), depth, rgb, trunc=self.field.trunc,
+                                     surface_samples=m.surface_samples, uniform_samples=m.uniform_samples,
+                                     range_d=m.range_d, near=m.near, far=m.far, weights=weights,
+                                     generator=self.generator, free_space_one_sided=k_amp > 1)
+            with section("backward"):
+                terms["total"].backward()
+            with section("optimiser"):
+                self.optimizer.step()
         self.steps += 1
         self.step_ms.append(1e3 * (time.perf_counter() - t0))
         self.last = {k: float(v.detach()) for k, v in terms.items()}

@@ -25,7 +25,9 @@ from torch import Tensor
 from ..backend import TAICHI_LOCK
 from ..config import Config
 from ..nn.decoder import ResidualField
+from ..profiling import section
 from ..volume.coarse import CoarseGrid
+from .hash_kernel import taichi_hash_interp
 from ..volume.query import query
 
 
@@ -77,6 +79,8 @@ class MixedField(torch.nn.Module):
         if residual or network_only:
             lo, hi = scene_box(centre, cfg.mapping.far if half_extent is None else half_extent)
             network = ResidualField.from_config(cfg.residual, lo, hi)
+            if cfg.residual.hash_kernel == "taichi":
+                network.grid.interp = taichi_hash_interp
         return cls(coarse, network, cfg.residual.trunc, network_only)
 
     @property
@@ -87,7 +91,7 @@ class MixedField(torch.nn.Module):
         """(tsdf [N] rescaled and clamped to [-clamp, clamp], rgb [N, 3], valid [N]), differentiable in
         the points. The Taichi query runs under :data:`~taichi_remix.backend.TAICHI_LOCK`."""
         vol = self.coarse.volume
-        with TAICHI_LOCK:
+        with section("coarse query"), TAICHI_LOCK:
             raw, rgb, valid = query(vol, points)
         return (raw * (vol.trunc / self.trunc)).clamp(-clamp, clamp), rgb, valid
 

@@ -11,6 +11,7 @@ import torch
 
 from ..config import MappingConfig
 from ..nn.mapper import mapping_loss
+from ..profiling import section
 from .field import MixedField, torch_threads
 from .keyframes import KeyframeDatabase, RayBatch, concat, sample_frame
 
@@ -79,11 +80,16 @@ class Mapper:
         Returns the loss terms as floats (``total`` included).
         """
         t0 = time.perf_counter()
-        with torch_threads(self.threads):
+        with section("mapping"), torch_threads(self.threads):
             self.optimizer.zero_grad(set_to_none=True)
-            terms = self.loss(self.rays(current_frame))
-            terms["total"].backward()
-            self.optimizer.step()
+            with section("rays"):
+                rays = self.rays(current_frame)
+            with section("forward"):
+                terms = self.loss(rays)
+            with section("backward"):
+                terms["total"].backward()
+            with section("optimiser"):
+                self.optimizer.step()
         self.steps += 1
         self.step_ms.append(1e3 * (time.perf_counter() - t0))
         self.last = {k: float(v.detach()) for k, v in terms.items()}

@@ -15,6 +15,8 @@ joins the corrected map, not the drifted one; a non-keyframe keeps its pose rela
 
 import os
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +26,7 @@ from ..backend import TAICHI_LOCK
 from ..config import Config
 from ..geometry import invert, so3_log
 from ..io.atomic import atomic_path
+from ..profiling import section
 from ..volume.coarse import CoarseGrid
 from .ba import BundleAdjuster
 from .field import MixedField
@@ -34,6 +37,18 @@ REFUSE_MOTION = 1e-3
 """Metres (of translation, or of rotation at 1 m) a keyframe must move to be re-fused."""
 
 CSV_TERMS = ("total", "rgb", "depth", "sdf", "fs", "smooth")
+
+
+@dataclass(frozen=True)
+class Activity:
+    """What the backend is doing: step ``done`` of ``total`` of a ``label`` (warm-up, mapping, BA, final pass)."""
+
+    label: str
+    done: int
+    total: int
+
+    def __str__(self) -> str:
+        return f"{self.label} {self.done}/{self.total}"
 
 
 def motion(a: np.ndarray, b: np.ndarray) -> float:
@@ -70,6 +85,11 @@ class OnlineMap:
         self.refused = 0
         self.busy_s = 0.0
         """Seconds spent in :meth:`on_frame`."""
+        self.activity: Activity | None = None
+        """The step running now (None between frames), for progress lines."""
+        self.frontend_idle = False
+        """Set while the frontend waits for this backend: the next steps use every torch thread instead of
+        ``threads`` (on 2 cores a warm-up at 1 thread left the other core idle for minutes)."""
 
     def is_keyframe(self, index: int) -> bool:
         return index % self.cfg.mapping.keyframe_every == 0
@@ -99,40 +119,59 @@ class OnlineMap:
                 if self.cfg.ba.mode != "none" and self.field.network is not None:
                     self.ba = BundleAdjuster(self.field, self.keyframes, self.cfg, self.cfg.system.seed,
                                              self.threads)
-            return self._map((frame, map_pose), m.warmup_iterations, 0)
+            return self._map((frame, map_pose), m.warmup_iterations, 0, "warm-up")
         if m.map_every > 0 and frame.index % m.map_every == 0:
             return self._map((frame, map_pose), m.iterations, self.cfg.ba.iterations)
         return None
 
-    def _map(self, current, map_steps: int, ba_steps: int) -> dict[str, float] | None:
+    def _threads(self) -> int | None:
+        return None if self.frontend_idle else self.threads
+
+    def _map(self, current, map_steps: int, ba_steps: int, label: str = "mapping") -> dict[str, float] | None:
         last = None
-        for _ in range(map_steps):
-            last = self.mapper.step(current)
-            self.history.append(("map", self.mapper.step_ms[-1], last))
-        if self.ba is not None and ba_steps and len(self.keyframes) >= 2:
-            for _ in range(ba_steps):
-                terms = self.ba.step()
-                if terms:
-                    self.history.append(("ba", self.ba.step_ms[-1], terms))
-            self.apply_corrections()
+        try:
+            for i in range(map_steps):
+                self.activity = Activity(label, i, map_steps)
+                self.mapper.threads = self._threads()
+                with section(label):
+                    last = self.mapper.step(current)
+                self.history.append(("map", self.mapper.step_ms[-1], last))
+            if self.ba is not None and ba_steps and len(self.keyframes) >= 2:
+                for i in range(ba_steps):
+                    self.activity = Activity("BA", i, ba_steps)
+                    self.ba.threads = self._threads()
+                    terms = self.ba.step()
+                    if terms:
+                        self.history.append(("ba", self.ba.step_ms[-1], terms))
+                self.apply_corrections()
+        finally:
+            self.activity = None
         return last
 
-    def finish(self) -> dict[str, float] | None:
+    def finish(self, on_step: Callable[[Activity], None] | None = None) -> dict[str, float] | None:
         """After the last frame: ``mapping.final_iterations`` steps on keyframe rays, with every torch
-        thread (the frontend is done). A schedule that maps rarely (lite) leaves most of the scene
-        under-trained without them: on the 300-frame 640x480 room the lite mesh was less accurate than
-        the coarse grid's. Returns the last step's losses (None when none ran)."""
+        thread (the frontend is done), calling ``on_step`` before each. A schedule that maps rarely (lite)
+        leaves most of the scene under-trained without them: on the 300-frame 640x480 room the lite mesh
+        was less accurate than the coarse grid's. Returns the last step's losses (None when none ran)."""
         if self.mapper is None or self.cfg.mapping.final_iterations <= 0:
             return None
         t0 = time.perf_counter()
-        threads, self.mapper.threads = self.mapper.threads, None
+        total = self.cfg.mapping.final_iterations
+        self.mapper.threads = None
         try:
             last = None
-            for _ in range(self.cfg.mapping.final_iterations):
-                last = self.mapper.step()
+            for i in range(total):
+                self.activity = Activity("final pass", i, total)
+                if on_step is not None:
+                    on_step(self.activity)
+                with section("final pass"):
+                    last = self.mapper.step()
                 self.history.append(("final", self.mapper.step_ms[-1], last))
+            if on_step is not None:
+                on_step(Activity("final pass", total, total))
         finally:
-            self.mapper.threads = threads
+            self.mapper.threads = self.threads
+            self.activity = None
             self.busy_s += time.perf_counter() - t0
         return last
 
@@ -144,7 +183,7 @@ class OnlineMap:
                 continue
             self.keyframes.set_pose(kf, pose)
             if self.cfg.ba.refuse and not self.network_only:
-                with TAICHI_LOCK:
+                with section("re-fusion"), TAICHI_LOCK:
                     self.coarse.refuse(self.keyframes.frame_index[kf], pose)
                 self.refused += 1
         last = len(self.keyframes) - 1

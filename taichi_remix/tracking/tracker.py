@@ -28,6 +28,7 @@ import numpy as np
 
 from ..config import TrackingConfig
 from ..io.frame import Frame
+from ..profiling import section
 from ..volume.sparse import SparseVolume
 from .points import FramePoints, PointFilter, point_weights
 from .pst import templates
@@ -93,8 +94,9 @@ class Tracker:
         """
         cfg = self.cfg
         start = np.array(init_pose, dtype=np.float64)
-        points = FramePoints(frame.depth, frame.intrinsics, self.point_filter)
-        check = points.sample(cfg.pixel_strides[-1], 0)
+        with section("points"):
+            points = FramePoints(frame.depth, frame.intrinsics, self.point_filter)
+            check = points.sample(cfg.pixel_strides[-1], 0)
         if len(check) == 0:
             return TrackResult(start, np.inf, 0, np.full(6, cfg.init_search_size), False)
         start_fit = _fitness(volume, check, start)
@@ -122,8 +124,9 @@ class Tracker:
         """The search against the fine volume from ``pose``, then the Gauss-Newton refinement on ``check``."""
         cfg = self.cfg
         pose, size = self._search(points, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
-        pose = refine_pose(volume, check, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost,
-                           weights=point_weights(check[:, 2], self.point_filter))
+        with section("refine"):
+            pose = refine_pose(volume, check, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost,
+                               weights=point_weights(check[:, 2], self.point_filter))
         return pose, size
 
     def _search(self, frame_points: FramePoints, volume: SparseVolume, pose: np.ndarray, init_size: float,
@@ -139,9 +142,11 @@ class Tracker:
         for k in range(iterations):
             n_particles = cfg.pst_sizes[k % len(cfg.pst_sizes)]
             rows = self.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
-            points = frame_points.sample(cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
-            fit, counts = score_particles(volume, points, pose, rows, size, interpolate,
-                                          point_weights(points[:, 2], self.point_filter))
+            with section("points"):
+                points = frame_points.sample(cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
+            with section("score coarse grid" if interpolate else "score"):
+                fit, counts = score_particles(volume, points, pose, rows, size, interpolate,
+                                              point_weights(points[:, 2], self.point_filter))
             fit = _penalise_lost_points(fit, counts, cfg.lost_point_cost)
             current.append(float(fit[0]))
             if cfg.early_stop and k >= 2 * cycle - 1 and current[k] > (1.0 - cfg.stop_gain) * current[k - cycle]:
@@ -162,7 +167,8 @@ class Tracker:
 
 def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray) -> tuple[float, int]:
     """Fitness and counted points of ``points`` (camera frame) at ``pose``."""
-    fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6))
+    with section("score"):
+        fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6))
     return float(fit[0]), int(counts[0])
 
 

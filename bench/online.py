@@ -1,0 +1,110 @@
+"""End to end on the CPU: ``taichi-remix fuse`` (lite and full, mapping and BA on) against Open3D's
+frame-to-model pipeline, on the same frames in the same run.
+
+Each system runs in its own process with the same thread count: ``fuse --preset P --no-eval`` (the
+command a user runs, with its worker thread, warm-up and final mapping pass), and Open3D's dense-SLAM
+model as ``bench/track.py`` runs it (ray cast, point-to-plane odometry, integration at our voxel size and
+truncation), which also writes its mesh. Every run folder is then scored by ``taichi-remix eval`` with
+the same culling, so the trajectories and meshes are measured alike. Prints wall time per frame
+(taichi-remix: from the first frame to the end of the final mapping pass, i.e. before meshing; Open3D:
+its per-frame total), the ratio to Open3D, ATE, the mesh's accuracy, completion and F1 at 5 cm, and
+peak memory.
+
+    python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
+    python bench/online.py --frames 60 --width 320 --height 240 --presets lite
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common import synthetic
+
+BENCH = Path(__file__).resolve().parent
+
+
+def _run(cmd: list[str], env: dict) -> float:
+    """Run a command (its output to our stderr); its wall seconds."""
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, env=env, stdout=sys.stderr)
+    return time.perf_counter() - t0
+
+
+def _evaluate(folder: Path, seq: str, env: dict) -> dict:
+    _run([sys.executable, "-m", "taichi_remix", "eval", str(folder), "--gt", seq, "--render-every", "1000000"], env)
+    return json.loads((folder / "metrics.json").read_text())
+
+
+def _row(name: str, ms: float, metrics: dict, rss: float, ref_ms: float | None) -> str:
+    mesh = metrics.get("mesh", {}).get("mesh.ply", {})
+    ate = metrics.get("trajectory", {}).get("traj.txt", {}).get("rmse_m")
+
+    def cm(v):
+        return f"{100 * v:.2f}" if v is not None else "n/a"
+
+    ratio = f"{ms / ref_ms:.2f}" if ref_ms else "1.00"
+    return (f"{name:14s} {ms:10.0f} {ratio:>6s} {cm(ate):>7s} {cm(mesh.get('accuracy_m')):>8s} "
+            f"{cm(mesh.get('completion_m')):>9s} {mesh.get('f1', float('nan')):6.3f} {rss:9.0f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seq", help="RGB-D sequence with ground truth (default: a cached synthetic room)")
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--noise", default="kinect")
+    ap.add_argument("--scene", default="room")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--presets", nargs="+", default=["lite", "full"], choices=["lite", "full"])
+    ap.add_argument("--out", help="folder for the run folders (default: a new temporary folder)")
+    args = ap.parse_args()
+
+    seq = args.seq or synthetic(args)
+    out = Path(args.out or tempfile.mkdtemp(prefix="taichi-remix-online-")).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "TAICHI_REMIX_THREADS": str(args.threads)}
+    if os.getloadavg()[0] > 0.5:
+        print(f"warning: load average {os.getloadavg()[0]:.1f} before the run: other processes skew the times",
+              file=sys.stderr)
+
+    from taichi_remix.config import dataset_config_for
+    from taichi_remix.io.sequence import detect_layout
+
+    config = dataset_config_for(detect_layout(seq), Path(seq)) or "full"  # Open3D at its voxel and truncation
+    o3d_dir = out / "open3d"
+    o3d_dir.mkdir(exist_ok=True)
+    track = subprocess.run([sys.executable, str(BENCH / "track.py"), "--worker", "open3d", "--seq", seq, "--frames",
+                            str(args.frames), "--threads", str(args.threads), "--preset", "full", "--config",
+                            config, "--out", str(o3d_dir),
+                            "--mesh", str(o3d_dir / "mesh.ply"), "--o3d-blocks", "10000"],
+                           check=True, env=env, capture_output=True, text=True)
+    o3d = json.loads(track.stdout.strip().splitlines()[-1])
+    os.replace(o3d["trajectory"], o3d_dir / "traj.txt")
+    o3d_ms = o3d["total_ms"]["mean"]
+    rows = [_row("Open3D", o3d_ms, _evaluate(o3d_dir, seq, env), o3d["peak_rss_mib"], None)]
+
+    for preset in args.presets:
+        folder = out / preset
+        _run([sys.executable, "-m", "taichi_remix", "--threads", str(args.threads), "fuse", seq, "--out", str(folder),
+              "--preset", preset, "--no-eval", "--max-frames", str(args.frames)], env)
+        metrics = _evaluate(folder, seq, env)  # keeps the run entry fuse wrote: wall time, frames, memory
+        run = metrics["run"]
+        ms = 1e3 * run["wall_s"] / run["frames"]
+        rows.append(_row(f"taichi {preset}", ms, metrics, run["peak_rss_mib"], o3d_ms))
+
+    print(f"{args.frames} frames of {seq}; {args.threads} threads; eval culled every 5th frame, F1 at 5 cm")
+    print(f"{'system':14s} {'ms/frame':>10s} {'ratio':>6s} {'ATE cm':>7s} {'acc cm':>8s} {'comp cm':>9s} "
+          f"{'F1':>6s} {'RSS MiB':>9s}")
+    print("\n".join(rows))
+    print(f"run folders: {out}")
+
+
+if __name__ == "__main__":
+    main()
