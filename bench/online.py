@@ -12,6 +12,9 @@ peak memory.
 
     python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
     python bench/online.py --frames 60 --width 320 --height 240 --presets lite
+
+On a short sequence the warm-up (200 steps) and the final pass (100 steps) dominate taichi-remix's time
+per frame; they are paid once per run.
 """
 
 import argparse
@@ -42,7 +45,7 @@ def _evaluate(folder: Path, seq: str, env: dict) -> dict:
 
 def _row(name: str, ms: float, metrics: dict, rss: float, ref_ms: float | None) -> str:
     mesh = metrics.get("mesh", {}).get("mesh.ply", {})
-    ate = metrics.get("trajectory", {}).get("traj.txt", {}).get("rmse_m")
+    ate = metrics.get("trajectory", {}).get("traj.txt", {}).get("ate", {}).get("rmse_m")
 
     def cm(v):
         return f"{100 * v:.2f}" if v is not None else "n/a"
@@ -87,6 +90,10 @@ def main() -> None:
                            check=True, env=env, capture_output=True, text=True)
     o3d = json.loads(track.stdout.strip().splitlines()[-1])
     os.replace(o3d["trajectory"], o3d_dir / "traj.txt")
+    from taichi_remix.run_folder import write_record
+
+    write_record(o3d_dir, Path(seq), {"dataset": None, "intrinsics": None, "depth_scale": None, "start": 0, "stride": 1,
+                                          "max_frames": args.frames, "tolerance": 0.02}, command="open3d frame-to-model")  # for eval
     o3d_ms = o3d["total_ms"]["mean"]
     rows = [_row("Open3D", o3d_ms, _evaluate(o3d_dir, seq, env), o3d["peak_rss_mib"], None)]
 

@@ -4,8 +4,8 @@ Same arithmetic as the PyTorch reference (``nn.encoding.hash_interp``, which the
 with): cell ``floor(x / cell_l)`` in float32, the instant-NGP hash (whose low bits equal the
 reference's int64 products), trilinear weights of the 8 corners. One kernel launch covers every point
 and level, where the reference runs a dozen torch operations per level: on 2 CPU threads a mapping
-step's lookups (120k points x 16 levels, forward and backward) took about 230 ms in PyTorch and about
-90 ms here. The forward runs one thread per point; the backward to the table one thread per level
+step's lookups (120k points x 16 levels, forward and backward) took about 230 ms in PyTorch and 50-70
+ms here. The forward runs one thread per point; the backward to the table one thread per level
 (no atomics, and a ray's consecutive samples, which share cells, are summed before they are written);
 the backward to the points (bundle adjustment) one thread per point. Level loops are not unrolled:
 unrolled, the kernels took 20-55 s to compile.
