@@ -4,7 +4,8 @@ Both track the same frames, the first placed at its ground truth: taichi-remix r
 (randomized search against the moving volume, then fusion); Open3D runs its own dense-SLAM model
 (``t.pipelines.slam.Model``, as in ``examples/python/t_reconstruction_system/dense_slam.py``): ray-cast
 the VoxelBlockGrid at the previous pose, multi-scale point-to-plane RGB-D odometry against it, integrate.
-Same voxel size and truncation (the config's moving volume), same thread count; each runs in its own
+Same voxel size and thread count; Open3D runs twice, at its own default truncation (8 voxels, the
+headline row) and at ours (the config's moving volume); each runs in its own
 subprocess so that peak memory (max RSS) is its own. Per-frame times leave out the first frame (placed,
 not tracked) and the next two (kernel compilation); "track" is the tracking alone (Open3D: ray cast +
 odometry), "total" the whole per-frame step including fusion. ATE is the RMSE after rigid alignment.
@@ -41,6 +42,8 @@ SKIP = 2
 DEPTH_SCALE = 1000.0  # Open3D input depth: uint16 millimetres
 DEPTH_MIN, DEPTH_MAX = 0.1, 6.0  # Open3D ray-cast / odometry / integration depth range, metres
 BLOCK_RESOLUTION = 8
+OPEN3D_TRUNC = 8.0
+"""Open3D's own default truncation in voxels (``slam.Model``'s ``trunc_voxel_multiplier``): its headline row."""
 
 
 def load_cfg(args):
@@ -94,7 +97,7 @@ def run_open3d(args, cfg, seq) -> dict:
         o3d.utility.set_max_threads(args.threads)
     device = o3c.Device("CPU:0")
     voxel = cfg.moving_volume.voxel_size
-    trunc = cfg.moving_volume.trunc_voxels
+    trunc = args.trunc_voxels or cfg.moving_volume.trunc_voxels
     intr = seq.intrinsics
     K = o3c.Tensor(np.asarray(intr.K, dtype=np.float64))
     criteria = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(n) for n in (6, 3, 1)]
@@ -165,7 +168,7 @@ def worker(args) -> None:
     t0 = time.perf_counter()
     r = run(args, cfg, seq)
     wall = time.perf_counter() - t0
-    name = "taichi-remix" if args.worker == "taichi" else "open3d"
+    name = "taichi-remix" if args.worker == "taichi" else f"open3d-trunc{args.trunc_voxels or 'ours'}"
     Path(args.out).mkdir(parents=True, exist_ok=True)
     traj = Path(args.out) / f"{name}.txt"
     write_tum(traj, np.asarray(r["stamps"]), r["poses"])
@@ -177,7 +180,9 @@ def worker(args) -> None:
     out = {k: v for k, v in r.items() if k not in ("stamps", "poses", "track_ms", "total_ms")}
     out.update(track_ms=stats(r["track_ms"]), total_ms=stats(r["total_ms"]), ate_cm=ate_cm,
                peak_rss_mib=rss_mib(), frames=len(seq), size=f"{seq.intrinsics.width}x{seq.intrinsics.height}",
-               voxel=cfg.moving_volume.voxel_size, trunc_voxels=cfg.moving_volume.trunc_voxels,
+               voxel=cfg.moving_volume.voxel_size,
+               trunc_voxels=(args.trunc_voxels if args.worker == "open3d" and args.trunc_voxels
+                             else cfg.moving_volume.trunc_voxels),
                wall_s=wall, trajectory=str(traj), per_frame_track_ms=r["track_ms"],
                per_frame_total_ms=r["total_ms"])
     print(json.dumps(out))
@@ -196,7 +201,8 @@ def ratio(a, b) -> str:
     return "n/a" if r is None else f"{r:.2f}"
 
 
-def report(args, t: dict, o: dict) -> None:
+def report(args, t: dict, o: dict, d: dict) -> None:
+    """The table: taichi-remix, Open3D at its own truncation (``d``, the headline) and at ours (``o``)."""
     n = t["track_ms"]["n"]
     print(f"{t['frames']} frames of {t['size']} from {args.seq}; voxel {t['voxel'] * 100:g} cm, "
           f"truncation {t['trunc_voxels']:g} voxels, {args.threads} threads, config {args.config_name}, "
@@ -206,14 +212,16 @@ def report(args, t: dict, o: dict) -> None:
     head = (f"{'':>20} {'track ms/frame':>18} {'total ms/frame':>18} {'ATE cm':>8} {'peak RSS MiB':>13} "
             f"{'failed':>7}")
     print(head)
-    for label, r in (("taichi-remix", t), ("Open3D", o)):
+    rows = (("taichi-remix", t), (f"Open3D trunc {d['trunc_voxels']:g}", d), (f"Open3D trunc {o['trunc_voxels']:g}", o))
+    for label, r in rows:
         cells = [f"{fmt(r[k]['median'])} ({fmt(r[k]['mean'])})" for k in ("track_ms", "total_ms")]
         print(f"{label:>20} {cells[0]:>18} {cells[1]:>18} {fmt(r['ate_cm'], '.2f'):>8} "
               f"{r['peak_rss_mib']:>13.0f} {r['failures']:>7}")
-    cells = [f"{ratio(t[k]['median'], o[k]['median'])} ({ratio(t[k]['mean'], o[k]['mean'])})"
-             for k in ("track_ms", "total_ms")]
-    print(f"{'ratio taichi/Open3D':>20} {cells[0]:>18} {cells[1]:>18} {ratio(t['ate_cm'], o['ate_cm']):>8} "
-          f"{ratio(t['peak_rss_mib'], o['peak_rss_mib']):>13}")
+    for label, r in rows[1:]:
+        cells = [f"{ratio(t[k]['median'], r[k]['median'])} ({ratio(t[k]['mean'], r[k]['mean'])})"
+                 for k in ("track_ms", "total_ms")]
+        print(f"{'ratio to ' + label[7:]:>20} {cells[0]:>18} {cells[1]:>18} {ratio(t['ate_cm'], r['ate_cm']):>8} "
+              f"{ratio(t['peak_rss_mib'], r['peak_rss_mib']):>13}")
     print(f"RSS before the first frame (imports, setup): taichi-remix {t['rss_start_mib']:.0f} MiB, "
           f"Open3D {o['rss_start_mib']:.0f} MiB; Open3D blocks {o['blocks']}, "
           f"median odometry fitness {fmt(o['fitness_median'], '.3f')}")
@@ -245,6 +253,7 @@ def main() -> None:
     parser.add_argument("--out", help="folder for the trajectories (default: a new temporary folder)")
     parser.add_argument("--worker", choices=["taichi", "open3d"], help=argparse.SUPPRESS)
     parser.add_argument("--mesh", help=argparse.SUPPRESS)  # the Open3D worker writes its mesh there
+    parser.add_argument("--trunc-voxels", type=float, default=0.0, help=argparse.SUPPRESS)  # Open3D's; 0: ours
     args = parser.parse_args()
     if args.worker:
         worker(args)
@@ -265,10 +274,11 @@ def main() -> None:
     if load > 0.5:
         print(f"warning: load average {load:.1f} before the run: other processes skew the times", file=sys.stderr)
     results = {}
-    for name in ("taichi", "open3d"):
+    for key, name, trunc in (("taichi", "taichi", 0.0), ("open3d_default", "open3d", OPEN3D_TRUNC),
+                             ("open3d", "open3d", 0.0)):
         cmd = [sys.executable, __file__, "--worker", name, "--seq", args.seq, "--frames", str(args.frames),
                "--threads", str(args.threads), "--preset", args.preset, "--out", args.out,
-               "--o3d-blocks", str(args.o3d_blocks)]
+               "--o3d-blocks", str(args.o3d_blocks), "--trunc-voxels", str(trunc)]
         cmd += ["--config", args.config] if args.config else []
         for item in args.set:
             cmd += ["--set", item]
@@ -276,7 +286,7 @@ def main() -> None:
         out = subprocess.run(cmd, check=False, stdout=subprocess.PIPE, text=True, env=env)  # stderr: progress, errors
         if out.returncode:
             sys.exit(f"{name} run failed (exit {out.returncode}); its messages are above")
-        results[name] = json.loads(out.stdout.strip().splitlines()[-1])
+        results[key] = json.loads(out.stdout.strip().splitlines()[-1])
 
     from taichi_remix.io.sequence import open_sequence
     from taichi_remix.io.trajectory import write_tum
@@ -285,8 +295,8 @@ def main() -> None:
           if r.gt_pose is not None]
     if gt:
         write_tum(Path(args.out) / "groundtruth.txt", np.array([s for s, _ in gt]), np.array([p for _, p in gt]))
-    t, o = results["taichi"], results["open3d"]
-    report(args, t, o)
+    t, o, d = results["taichi"], results["open3d"], results["open3d_default"]
+    report(args, t, o, d)
     if args.json:
         summary = {"seq": args.seq, "frames": t["frames"], "size": t["size"], "threads": args.threads,
                    "preset": args.preset, "config": args.config, "set": args.set, "skip_tracked": SKIP,
@@ -295,7 +305,7 @@ def main() -> None:
                                     "initial_block_capacity": args.o3d_blocks,
                                     "depth_scale": DEPTH_SCALE, "depth_min": DEPTH_MIN, "depth_max": DEPTH_MAX,
                                     "method": "PointToPlane", "iterations": [6, 3, 1], "depth_diff": 0.07},
-                   "taichi-remix": t, "open3d": o,
+                   "taichi-remix": t, "open3d": o, "open3d_default_trunc": d,
                    "ratio_taichi_over_open3d": {
                        "track_ms_median": ratio_value(t["track_ms"]["median"], o["track_ms"]["median"]),
                        "track_ms_mean": ratio_value(t["track_ms"]["mean"], o["track_ms"]["mean"]),
