@@ -319,9 +319,9 @@ class _Worker:
         self._raise()
 
     def close(self, on_backend: Callable[[Activity | None], None] | None = None) -> None:
-        """Drain the queue and stop the thread."""
-        with self.cond:
-            self._wait(lambda: not self.pending or self.error is not None, on_backend)
-        self.jobs.put(None)
-        self.thread.join()
-        self._raise()
+        """Drain the queue (re-raising a worker failure) and stop the thread."""
+        try:
+            self.drain(on_backend)
+        finally:
+            self.jobs.put(None)
+            self.thread.join()
