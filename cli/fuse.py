@@ -75,7 +75,8 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
     """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame, after
     bundle adjustment), traj_frontend.txt (the poses as tracked), mesh.ply (the mixed field; with
     --residual off the fine TSDF volume), mesh_coarse.ply (the coarse grid), config.yaml, run.json (what
-    the run read), tracking.csv (per-frame fitness, valid points, flags, final search size), timings.csv
+    the run read), tracking.csv (per-frame fitness, valid points, flags, final search size, search
+    iterations), timings.csv
     profile.csv (the time of every stage, see --profile) and, with the residual, mapping.csv
     (milliseconds and losses of every mapping and BA step) and
     checkpoint/residual.pt (network, optimiser and pose-model state); then evaluates it like

@@ -37,6 +37,9 @@ class TrackingConfig:
     """Particle-swarm-template sizes, cycled by iteration k as pst_sizes[k % len]."""
     pixel_strides: tuple[int, ...] = (32, 16, 8)
     """Pixel strides of the frame points scored per iteration (at 640 px width, scaled), cycled like pst_sizes."""
+    check_stride: int = 8
+    """Pixel stride (at 640 px width) of the points a result is judged by (convergence, fitness, flags) and
+    refined on."""
     templates_per_size: int = 3
     """Distinct templates of each size, rotated across iterations."""
     init_search_size: float = 0.02
@@ -74,7 +77,9 @@ class TrackingConfig:
     early_stop: bool = True
     """Stop the search before ``iterations`` once it converged (the paper always runs all of them)."""
     stop_gain: float = 0.01
-    """Converged: a whole template cycle lowered the fitness by less than this fraction."""
+    """An iteration gains when it lowers the best fitness of the frame's check points by this fraction."""
+    stop_patience: int = 2
+    """Converged: this many iterations in a row gained nothing."""
     refine_iterations: int = 10
     """Gauss-Newton steps on the trilinear TSDF after the search (sub-voxel accuracy; 0 = off)."""
     coarse_stage_level: float = 0.5

@@ -40,6 +40,8 @@ class TrackedFrame:
     track_ms: float
     search_size: float = 0.0
     """Largest final search size over the six dimensions (how far the search still looked)."""
+    iterations: int = 0
+    """Iterations of the randomized search (how hard the frame was)."""
 
 
 @dataclass
@@ -91,7 +93,8 @@ class ExplicitPipeline:
                 result = self.tracker.track(frame, self.moving, init, coarse=self.fusion.coarse.volume)
             pose = result.pose if result.ok else self.good_poses[-1]
             tracked = TrackedFrame(frame.index, frame.timestamp, pose, result.fitness, result.valid_points,
-                                   result.ok, 1e3 * (time.perf_counter() - t0), float(result.search_size.max()))
+                                   result.ok, 1e3 * (time.perf_counter() - t0), float(result.search_size.max()),
+                                   result.iterations)
         if tracked.ok:
             if self.lost_since is not None:
                 self._fill_gap(tracked)
@@ -162,7 +165,7 @@ class ExplicitPipeline:
 
     def tracking_csv(self) -> str:
         """Per-frame tracking health as CSV text."""
-        rows = ["frame,timestamp,fitness,valid_points,ok,track_ms,search_size"]
+        rows = ["frame,timestamp,fitness,valid_points,ok,track_ms,search_size,iterations"]
         rows += [f"{f.index},{f.timestamp:.6f},{f.fitness:.5f},{f.valid_points},{int(f.ok)},{f.track_ms:.2f},"
-                 f"{f.search_size:.5f}" for f in self.frames]
+                 f"{f.search_size:.5f},{f.iterations}" for f in self.frames]
         return "\n".join(rows) + "\n"

@@ -69,3 +69,32 @@ def test_particle_poses_compose_translation_and_left_rotation():
     np.testing.assert_allclose(T[:3, 3], TRUE_POSE[:3, 3] + [0.1, 0, 0])
     dR = quat_to_matrix(np.array([0, 0, np.sin(0.05), np.cos(0.05)]))
     np.testing.assert_allclose(T[:3, :3], dR @ TRUE_POSE[:3, :3], atol=1e-12)
+
+
+@pytest.mark.parametrize("scale,max_advanced", [(1.0, 200), (0.3, 200), (0.3, 5), (3.0, 1000)])
+def test_advanced_set_matches_scoring_every_particle(volume, scale, max_advanced):
+    from taichi_remix.tracking.score import CHUNK, advanced_particles, penalise_lost_points, score_particles
+
+    points = backproject(scene_depth(TRUE_POSE), SMALL)[::3]
+    rows = build_template(3 * CHUNK, 0)  # several chunks, so the stop after max_advanced is exercised
+    size = scale * np.array([0.01, 0.01, 0.01, 0.005, 0.005, 0.005])
+    start = TRUE_POSE @ se3_exp(np.array([0.004, 0.0, -0.003, 0.0, 0.002, 0.0]))
+    fitness, counts = score_particles(volume, points, start, rows, size)
+    penalised = penalise_lost_points(fitness, counts, counts[0], 0.7)
+    expected = np.flatnonzero((penalised < penalised[0]) & (2 * counts >= counts[0]))[:max_advanced]
+    ref, idx, fit = advanced_particles(volume, points, start, rows, size, max_advanced, 0.7)
+    assert len(expected) > 0, "the case must have improving particles"
+    assert ref == pytest.approx(float(fitness[0]), rel=1e-6)
+    np.testing.assert_array_equal(idx, expected)
+    np.testing.assert_allclose(fit, penalised[expected], rtol=1e-5)
+
+
+def test_when_the_current_pose_sees_nothing_any_particle_that_sees_something_advances(volume):
+    from taichi_remix.tracking.score import advanced_particles
+
+    points = backproject(scene_depth(TRUE_POSE), SMALL)[::7]
+    rows = np.array([[0, 0, 0, 0, 0, 0], [-1.0, 0, 0, 0, 0, 0], [1.0, 0, 0, 0, 0, 0]], np.float32)
+    away = TRUE_POSE.copy()
+    away[0, 3] += 5.0  # the current pose looks past the volume; row 1 brings it back
+    ref, idx, fit = advanced_particles(volume, points, away, rows, np.array([5.0, 0, 0, 0, 0, 0]), 200)
+    assert np.isinf(ref) and list(idx) == [1] and fit[0] < 0.2

@@ -79,3 +79,61 @@ def test_overlap_is_kept_exactly_across_moves():
         i = rows[tuple(b.coords[j])]
         np.testing.assert_array_equal(a.weight[i], b.weight[j])
         np.testing.assert_array_equal(a.tsdf[i], b.tsdf[j])
+
+
+def test_nearest_codes_follow_the_tsdf_through_moves_and_a_checkpoint():
+    import pickle
+
+    import torch
+
+    from taichi_remix.volume.layout import CODE_SCALE
+    from taichi_remix.volume.query import nearest
+
+    cfg = MovingVolumeConfig(size=(2.0, 2.0, 2.0), voxel_size=0.04, trunc_voxels=3.0, recentre_distance=0.3)
+    moving, _, _, _ = fuse_corridor(40, 0.05, cfg)
+    assert moving.moves > 0
+
+    def check(volume):
+        blocks = volume.export_blocks(raw=True)
+        rng = np.random.default_rng(0)
+        voxels = blocks.coords[rng.integers(len(blocks.coords), size=4000)] * 8 + rng.integers(8, size=(4000, 3))
+        tsdf, valid = nearest(volume, torch.tensor(voxels * volume.voxel_size, dtype=torch.float32))
+        row = {tuple(c): i for i, c in enumerate(blocks.coords)}
+        ref = np.array([blocks.tsdf[(row[tuple(v // 8)], *(v % 8))] for v in voxels])
+        observed = np.array([blocks.weight[(row[tuple(v // 8)], *(v % 8))] > 0 for v in voxels])
+        assert observed.any() and not observed.all()
+        np.testing.assert_array_equal(valid.numpy(), observed)
+        np.testing.assert_allclose(tsdf.numpy()[observed], ref[observed], atol=0.5 / CODE_SCALE + 1e-6)
+
+    check(moving)
+    check(pickle.loads(pickle.dumps(moving)))  # a restored volume rebuilds its codes
+
+
+def test_codes_score_like_the_float_tsdf_and_clear_on_deintegration():
+    from taichi_remix.geometry import backproject
+    from taichi_remix.tracking.pst import build_template
+    from taichi_remix.tracking.score import score_particles
+    from taichi_remix.volume.layout import CODE_SCALE
+    from taichi_remix.volume.sparse import SparseVolume
+
+    rgb = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    plain, coded = (SparseVolume(0.04, 0.12, 40.0, extent=(50.0,) * 3, with_color=False, nearest_codes=c)
+                    for c in (False, True))
+    frames = [(corridor_depth(corridor_pose(i, 0.05)), corridor_pose(i, 0.05)) for i in range(6)]
+    for depth, pose in frames:
+        plain.integrate(depth, rgb, INTR, pose)
+        coded.integrate(depth, rgb, INTR, pose)
+    depth, pose = frames[3]
+    points = backproject(depth, INTR)[::3]
+    rows = build_template(256, 0)
+    size = np.array([0.05, 0.05, 0.05, 0.02, 0.02, 0.02])
+    for interpolate in (False, True):
+        f_plain, c_plain = score_particles(plain, points, pose, rows, size, interpolate)
+        f_coded, c_coded = score_particles(coded, points, pose, rows, size, interpolate)
+        np.testing.assert_array_equal(c_coded, c_plain)
+        seen = c_plain > 0
+        assert seen.sum() > 200
+        np.testing.assert_allclose(f_coded[seen], f_plain[seen], atol=0.5 / CODE_SCALE + 1e-5)
+    for depth, pose in frames:
+        coded.integrate(depth, rgb, INTR, pose, sign=-1)
+    assert score_particles(coded, points, pose, rows[:1], size)[1][0] == 0  # nothing observed any more

@@ -1,4 +1,4 @@
-"""Scoring every particle of a template in one Taichi launch (the tracker's fitness evaluation).
+"""Scoring the particles of a template (the tracker's fitness evaluation) in Taichi launches.
 
 A particle is the current pose perturbed by one template row scaled per dimension by the search size:
 rows read as ``[tx, ty, tz, qx, qy, qz]``, the translation is added and the rotation (the unit
@@ -6,14 +6,25 @@ quaternion with that vector part) is left-multiplied. Its fitness is the mean |T
 weighted when the points carry weights) of the frame's sampled points transformed by it, over the points
 that land on observed voxels (nearest-voxel lookups, or trilinear ones, which the coarse grid's wide
 voxels need). A particle with no such point gets fitness ``inf``, so it can never win.
+
+The search needs only the particles that beat the current pose, and at most ``max_advanced`` of them in
+template order, so :func:`advanced_particles` scores the template in chunks, in order, until it holds
+that many, and drops a particle as soon as a lower bound on its (lost-point penalised) fitness exceeds
+the current pose's. Both are exact: the advanced set is the one a full scoring gives. On 640x480 frames
+they cut the lookups of a frame's search several times (bench/track.py).
 """
 
 import numpy as np
 import taichi as ti
 
 from ..geometry import make_pose, quat_to_matrix
-from ..volume.query import nearest_tsdf, trilinear
+from ..volume.query import nearest_tsdf, trilinear_tsdf
 from ..volume.sparse import SparseVolume
+
+CHUNK = 1024
+"""Particles per launch of :func:`advanced_particles` (the stop test runs between launches)."""
+BOUND_EVERY = 32
+"""Points between two tests of a particle's lower bound."""
 
 
 def particle_poses(pose: np.ndarray, rows: np.ndarray, search_size: np.ndarray) -> np.ndarray:
@@ -25,13 +36,41 @@ def particle_poses(pose: np.ndarray, rows: np.ndarray, search_size: np.ndarray) 
     return make_pose(R, pose[:3, 3] + step[:, :3])
 
 
+@ti.func
+def _penalised(total, n, n_ref, lost_cost):
+    """Fitness ``total / n`` with the points lost relative to ``n_ref`` counted as truncated ones."""
+    lost = lost_cost * ti.max(n_ref - n, 0)
+    return (total + lost) / ti.max(n + lost, 1e-12)
+
+
+@ti.func
+def _lower_bound(total, n, remaining, n_ref, lost_cost):
+    """The least penalised fitness a particle can end with after ``total`` over ``n`` valid points, with
+    ``remaining`` points to go: every remaining point valid at |TSDF| 0, or some of them lost.
+
+    The penalised fitness is monotone in the final count on either side of ``n_ref``, so its least value
+    lies at an end of the reachable counts or at ``n_ref``; a particle that cannot keep half the points of
+    the current pose is not counted at all.
+    """
+    bound = ti.min(_penalised(total, n, n_ref, lost_cost), _penalised(total, n + remaining, n_ref, lost_cost))
+    if n < n_ref < n + remaining:
+        bound = ti.min(bound, _penalised(total, n_ref, n_ref, lost_cost))
+    if 2 * (n + remaining) < n_ref:
+        bound = ti.math.inf
+    return bound
+
+
 @ti.kernel
 def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types.ndarray(),
                   rows: ti.types.ndarray(), size: ti.types.ndarray(), weights: ti.types.ndarray(),
-                  fitness: ti.types.ndarray(), counts: ti.types.ndarray(), interpolate: ti.template()):
+                  first: ti.i32, fitness: ti.types.ndarray(), counts: ti.types.ndarray(),
+                  interpolate: ti.template(), weighted: ti.template(), bounded: ti.template(), limit: ti.f32,
+                  n_ref: ti.i32, lost_cost: ti.f32):
     R0 = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     t0 = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
-    for k in range(rows.shape[0]):  # one thread per particle, a serial loop over the points
+    m = points.shape[0]
+    for j in range(fitness.shape[0]):  # one thread per particle, a serial loop over the points
+        k = first + j
         dt = ti.Vector([rows[k, 0] * size[0], rows[k, 1] * size[1], rows[k, 2] * size[2]])
         qv = ti.Vector([rows[k, 3] * size[3], rows[k, 4] * size[4], rows[k, 5] * size[5]])
         qw = ti.sqrt(ti.max(1.0 - qv.dot(qv), 0.0))
@@ -44,19 +83,53 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
         total = 0.0
         wsum = 0.0
         n = 0
-        for i in range(points.shape[0]):
-            p = R @ ti.Vector([points[i, 0], points[i, 1], points[i, 2]]) + t
-            ok, value = 0, 0.0
-            if ti.static(interpolate):
-                ok, value, _grad, _rgb, _jac = trilinear(vol, p, ti.f32, False)
-            else:
-                ok, value = nearest_tsdf(vol, p)
-            if ok:
-                total += weights[i] * ti.abs(value)
-                wsum += weights[i]
-                n += 1
-        counts[k] = n
-        fitness[k] = total / wsum if n > 0 else ti.math.inf
+        dropped = 0
+        start = 0
+        while start < m and not dropped:  # runs of BOUND_EVERY points, the bound tested between runs
+            end = ti.min(start + BOUND_EVERY, m)
+            for i in range(start, end):
+                p = R @ ti.Vector([points[i, 0], points[i, 1], points[i, 2]]) + t
+                ok, value = 0, 0.0
+                if ti.static(interpolate):
+                    ok, value = trilinear_tsdf(vol, p)
+                else:
+                    ok, value = nearest_tsdf(vol, p)
+                if ok:
+                    if ti.static(weighted):
+                        total += weights[i] * ti.abs(value)
+                        wsum += weights[i]
+                    else:
+                        total += ti.abs(value)
+                    n += 1
+            if ti.static(bounded):
+                dropped = _lower_bound(total, n, m - end, n_ref, lost_cost) > limit
+            start = end
+        if ti.static(not weighted):
+            wsum = ti.cast(n, ti.f32)
+        counts[j] = n
+        fitness[j] = total / wsum if n > 0 and not dropped else ti.math.inf
+
+
+def _launch(vol: SparseVolume, points: np.ndarray, pose: np.ndarray, rows: np.ndarray, size: np.ndarray,
+            weights: np.ndarray | None, first: int, n: int, interpolate: bool, limit: float = np.inf,
+            n_ref: int = 0, lost_cost: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    fitness = np.empty(n, np.float32)
+    counts = np.empty(n, np.int32)
+    if n:
+        weighted = weights is not None
+        _score_kernel(vol, points, pose, rows, size, weights if weighted else _NO_WEIGHTS, first, fitness, counts,
+                      interpolate, weighted, bool(np.isfinite(limit)), limit, n_ref, lost_cost)
+    return fitness, counts
+
+
+_NO_WEIGHTS = np.ones(1, np.float32)
+
+
+def _inputs(points_cam, pose, rows, search_size, weights):
+    points = np.ascontiguousarray(points_cam, dtype=np.float32).reshape(-1, 3)
+    weights = None if weights is None else np.ascontiguousarray(weights, dtype=np.float32)
+    return (points, np.ascontiguousarray(pose, dtype=np.float32), np.ascontiguousarray(rows, dtype=np.float32),
+            np.ascontiguousarray(search_size, dtype=np.float32), weights)
 
 
 def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
@@ -73,13 +146,52 @@ def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray,
         interpolate: trilinear instead of nearest-voxel lookups.
         weights: [M] weight of each point in the mean (default: all 1).
     """
-    points = np.ascontiguousarray(points_cam, dtype=np.float32)
-    weights = (np.ones(len(points), np.float32) if weights is None
-               else np.ascontiguousarray(weights, dtype=np.float32))
-    rows = np.ascontiguousarray(rows, dtype=np.float32)
-    fitness = np.empty(len(rows), np.float32)
-    counts = np.empty(len(rows), np.int32)
-    if len(rows):
-        _score_kernel(vol, points.reshape(-1, 3), np.ascontiguousarray(pose, dtype=np.float32), rows,
-                      np.ascontiguousarray(search_size, dtype=np.float32), weights, fitness, counts, interpolate)
-    return fitness, counts
+    points, pose32, rows32, size, w = _inputs(points_cam, pose, rows, search_size, weights)
+    return _launch(vol, points, pose32, rows32, size, w, 0, len(rows32), interpolate)
+
+
+def penalise_lost_points(fitness: np.ndarray, counts: np.ndarray, n_ref: int, lost_cost: float = 1.0) -> np.ndarray:
+    """Fitness with every point a particle sees fewer than the current pose (``n_ref`` points) counted as
+    ``lost_cost`` points of |TSDF| = 1.
+
+    The mean over observed points alone rewards poses that push points off the observed surface (behind
+    it, into unobserved voxels): a frame shifted by the truncation along the view then fits well. A full
+    penalty (1) rewards poses that keep the frame on the mapped part of the scene, i.e. that move less
+    than the camera did, since the part of the view that is new is unobserved at the true pose.
+    """
+    lost = lost_cost * np.maximum(n_ref - counts, 0)
+    with np.errstate(invalid="ignore"):
+        return np.where(counts > 0, (fitness * counts + lost) / np.maximum(counts + lost, 1), np.inf).astype(np.float32)
+
+
+def advanced_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
+                       search_size: np.ndarray, max_advanced: int, lost_cost: float = 1.0,
+                       interpolate: bool = False, weights: np.ndarray | None = None
+                       ) -> tuple[float, np.ndarray, np.ndarray]:
+    """The current pose's fitness and the advanced set of a template: the first ``max_advanced``
+    particles in template order whose lost-point penalised fitness beats the current pose (row 0) while
+    they see at least half its points, as (fitness of row 0, their row indices, their fitness).
+
+    The arguments are those of :func:`score_particles`, with ``lost_cost`` the weight of a lost point.
+    Without ``weights`` a particle is dropped once its lower bound exceeds the current fitness (with
+    weights the bound does not hold and every point is scored).
+    """
+    points, pose32, rows32, size, w = _inputs(points_cam, pose, rows, search_size, weights)
+    f0, c0 = _launch(vol, points, pose32, rows32, size, w, 0, 1, interpolate)
+    ref, n_ref = float(f0[0]), int(c0[0])  # a current pose that sees nothing: any particle that does wins
+    limit = ref * (1 + 1e-5) + 1e-6 if weights is None else np.inf  # rounding must not drop a tie-breaker
+    chosen, fits = [], []
+    found = 0
+    for first in range(1, len(rows32), CHUNK):
+        n = min(CHUNK, len(rows32) - first)
+        fit, counts = _launch(vol, points, pose32, rows32, size, w, first, n, interpolate, limit, n_ref, lost_cost)
+        fit = penalise_lost_points(fit, counts, n_ref, lost_cost)
+        better = np.flatnonzero((fit < ref) & (2 * counts >= n_ref))
+        chosen.append(first + better)
+        fits.append(fit[better])
+        found += len(better)
+        if found >= max_advanced:
+            break
+    idx = np.concatenate(chosen)[:max_advanced] if chosen else np.zeros(0, np.int64)
+    fit = np.concatenate(fits)[:max_advanced] if fits else np.zeros(0, np.float32)
+    return ref, idx, fit

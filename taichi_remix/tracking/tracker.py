@@ -33,7 +33,7 @@ from ..volume.sparse import SparseVolume
 from .points import FramePoints, PointFilter, point_weights
 from .pst import templates
 from .refine import refine_pose
-from .score import particle_poses, score_particles
+from .score import advanced_particles, particle_poses, penalise_lost_points, score_particles
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,8 @@ class TrackResult:
     """[6] final search size."""
     ok: bool
     """False when the frame was flagged: too few valid points or fitness above the threshold."""
+    iterations: int = 0
+    """Iterations the randomized searches ran (fine and coarse stages together)."""
 
 
 class Tracker:
@@ -96,19 +98,20 @@ class Tracker:
         start = np.array(init_pose, dtype=np.float64)
         with section("points"):
             points = FramePoints(frame.depth, frame.intrinsics, self.point_filter)
-            check = points.sample(cfg.pixel_strides[-1], 0)
+            check = points.sample(cfg.check_stride, 0)
         if len(check) == 0:
             return TrackResult(start, np.inf, 0, np.full(6, cfg.init_search_size), False)
         start_fit = _fitness(volume, check, start)
-        pose, size = self._fine(points, check, volume, start)
+        pose, size, iterations = self._fine(points, check, volume, start, start_fit)
         fitness, count = _fitness(volume, check, pose)
         trigger = self.threshold(cfg.coarse_stage_level)
         if coarse is not None and cfg.coarse_iterations > 0 and not max(start_fit[0], fitness) <= trigger:
             # The start or the result fits badly: search the coarse grid from the start, then the fine volume
             # again, and keep the better result (a coarse result taken unseen pulled fast frames 5-7 cm off).
-            moved, _ = self._search(points, coarse, start, cfg.coarse_init_search_size, cfg.coarse_iterations,
-                                    cfg.coarse_scale_coefficient, interpolate=True)
-            moved, moved_size = self._fine(points, check, volume, moved)
+            moved, _, coarse_its = self._search(points, check, coarse, start, cfg.coarse_init_search_size,
+                                                cfg.coarse_iterations, cfg.coarse_scale_coefficient, interpolate=True)
+            moved, moved_size, fine_its = self._fine(points, check, volume, moved)
+            iterations += coarse_its + fine_its
             moved_fit = _fitness(volume, check, moved)
             if moved_fit[0] < fitness:
                 pose, size, (fitness, count) = moved, moved_size, moved_fit
@@ -117,71 +120,71 @@ class Tracker:
         ok = count >= cfg.min_valid_points and fitness <= self.threshold(cfg.flag_level)
         if ok:
             self.recent_fitness.append(fitness)
-        return TrackResult(pose, fitness, count, size, ok)
+        return TrackResult(pose, fitness, count, size, ok, iterations)
 
-    def _fine(self, points: FramePoints, check: np.ndarray, volume: SparseVolume,
-              pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The search against the fine volume from ``pose``, then the Gauss-Newton refinement on ``check``."""
+    def _fine(self, points: FramePoints, check: np.ndarray, volume: SparseVolume, pose: np.ndarray,
+              pose_fit: tuple[float, int] | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+        """The search against the fine volume from ``pose`` (with its fitness and count on ``check`` when
+        known), then the Gauss-Newton refinement on ``check``; returns the pose, search size and search
+        iterations."""
         cfg = self.cfg
-        pose, size = self._search(points, volume, pose, cfg.init_search_size, cfg.iterations, cfg.scale_coefficient)
+        pose, size, iterations = self._search(points, check, volume, pose, cfg.init_search_size, cfg.iterations,
+                                              cfg.scale_coefficient, pose_fit=pose_fit)
         with section("refine"):
             pose = refine_pose(volume, check, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost,
                                weights=point_weights(check[:, 2], self.point_filter))
-        return pose, size
+        return pose, size, iterations
 
-    def _search(self, frame_points: FramePoints, volume: SparseVolume, pose: np.ndarray, init_size: float,
-                iterations: int, scale: float, interpolate: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """``iterations`` steps of the randomized search from ``pose``; returns the pose and the search size.
+    def _search(self, frame_points: FramePoints, check: np.ndarray, volume: SparseVolume, pose: np.ndarray,
+                init_size: float, iterations: int, scale: float,
+                interpolate: bool = False, pose_fit: tuple[float, int] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, int]:
+        """At most ``iterations`` steps of the randomized search from ``pose`` (with its fitness and count on
+        ``check`` when known); returns the pose that fits the ``check`` points best, its search size and the
+        iterations run.
 
+        Each iteration scores its own stride and offset, whose fitness values cannot be compared, so
+        convergence is judged on the fixed ``check`` points: the search stops once ``stop_patience``
+        iterations in a row lowered their best fitness by less than ``stop_gain`` (on the 640x480 room the
+        swarm stops gaining after three or four of lite's 11 iterations; the refinement finishes the job).
         Lookups are trilinear when ``interpolate`` (the coarse grid's wide voxels need it), else nearest-voxel.
         """
         cfg = self.cfg
         size = np.full(6, init_size)
-        cycle = len(cfg.pst_sizes)
-        current = []  # fitness of the current pose per iteration (same template and stride every cycle)
+        best_fit, n_ref = pose_fit if pose_fit is not None else _fitness(volume, check, pose, interpolate)
+        best, best_size, gained = pose, size, -1
+        k = -1
         for k in range(iterations):
             n_particles = cfg.pst_sizes[k % len(cfg.pst_sizes)]
             rows = self.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
             with section("points"):
                 points = frame_points.sample(cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
             with section("score coarse grid" if interpolate else "score"):
-                fit, counts = score_particles(volume, points, pose, rows, size, interpolate,
-                                              point_weights(points[:, 2], self.point_filter))
-            fit = _penalise_lost_points(fit, counts, cfg.lost_point_cost)
-            current.append(float(fit[0]))
-            if cfg.early_stop and k >= 2 * cycle - 1 and current[k] > (1.0 - cfg.stop_gain) * current[k - cycle]:
-                break  # a whole template cycle gained less than stop_gain: converged (or stuck)
-            better = np.flatnonzero((fit < fit[0]) & (counts >= 0.5 * counts[0]) & (counts > 0))
-            better = better[: cfg.max_advanced]
+                ref, better, better_fit = advanced_particles(
+                    volume, points, pose, rows, size, cfg.max_advanced, cfg.lost_point_cost, interpolate,
+                    point_weights(points[:, 2], self.point_filter))
             if len(better) == 0:
                 size = np.maximum(size * 0.5, cfg.min_search_size)
-                continue
-            gain = (fit[0] - fit[better]).astype(np.float64)
-            step_rows = (gain[:, None] * rows[better]).sum(axis=0) / gain.sum()
-            pose = particle_poses(pose, step_rows[None], size)[0]
-            step = np.abs(step_rows * size)
-            s_hat = step / max(float(np.linalg.norm(step)), 1e-12)
-            size = scale * float(np.mean(fit[better])) * s_hat + cfg.min_search_size
-        return pose, size
+            else:
+                gain = (ref - better_fit).astype(np.float64)
+                step_rows = (gain[:, None] * rows[better]).sum(axis=0) / gain.sum()
+                pose = particle_poses(pose, step_rows[None], size)[0]
+                step = np.abs(step_rows * size)
+                s_hat = step / max(float(np.linalg.norm(step)), 1e-12)
+                size = scale * float(np.mean(better_fit)) * s_hat + cfg.min_search_size
+                fit, count = _fitness(volume, check, pose, interpolate)
+                fit = float(penalise_lost_points(np.float32([fit]), np.int32([count]), n_ref, cfg.lost_point_cost)[0])
+                if fit < best_fit:
+                    if fit < (1.0 - cfg.stop_gain) * best_fit:
+                        gained = k
+                    best, best_size, best_fit = pose, size, fit
+            if cfg.early_stop and k - gained >= cfg.stop_patience:
+                break  # the swarm stopped gaining: converged (or stuck)
+        return best, best_size, k + 1
 
 
-def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray) -> tuple[float, int]:
+def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray, interpolate: bool = False) -> tuple[float, int]:
     """Fitness and counted points of ``points`` (camera frame) at ``pose``."""
-    with section("score"):
-        fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6))
+    with section("score coarse grid" if interpolate else "score"):
+        fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6), interpolate)
     return float(fit[0]), int(counts[0])
-
-
-def _penalise_lost_points(fitness: np.ndarray, counts: np.ndarray, lost_cost: float = 1.0) -> np.ndarray:
-    """Fitness with every point a particle sees fewer than the current pose (row 0) counted as
-    ``lost_cost`` points of |TSDF| = 1.
-
-    The mean over observed points alone rewards poses that push points off the observed surface (behind
-    it, into unobserved voxels): a frame shifted by the truncation along the view then fits well. A full
-    penalty (1) rewards poses that keep the frame on the mapped part of the scene, i.e. that move less
-    than the camera did, since the part of the view that is new is unobserved at the true pose.
-    """
-    ref = counts[0]
-    lost = lost_cost * np.maximum(ref - counts, 0)
-    with np.errstate(invalid="ignore"):
-        return np.where(counts > 0, (fitness * counts + lost) / np.maximum(counts + lost, 1), np.inf).astype(np.float32)

@@ -45,7 +45,7 @@ class CoarseGrid:
     """
 
     def __init__(self, cfg: CoarseGridConfig):
-        self.volume = SparseVolume(cfg.voxel_size, cfg.trunc, cfg.max_weight, with_color=True)
+        self.volume = SparseVolume(cfg.voxel_size, cfg.trunc, cfg.max_weight, with_color=True, nearest_codes=True)
         self.downsample = cfg.keyframe_depth_downsample
         self.frames: dict[int, _StoredFrame] = {}
 

@@ -11,7 +11,12 @@ possible: Taichi 1.7.4 on the CPU hangs or crashes once a process holds about 16
 so a run's three volumes use one (moving volume) or two (coarse grid, fine volume) each. The pointer
 level right under the dense top is fully allocated, so its cells are kept under 128^3 (16 MB).
 The deepest pointer cell (one per block) also holds ``stamp``, the last frame that touched the block,
-used to list each frame's blocks without duplicates.
+used to list each frame's blocks without duplicates, and, in a volume that is tracked against (the
+moving volume), a second dense 8^3 child of one byte per voxel: the TSDF coded in 8 bits
+(:data:`CODE_SCALE`), 0 where unobserved. The tracker's nearest-voxel lookups read that byte alone, a
+512-byte block instead of the 4 KiB of f32 TSDF and weight, two tree walks and fewer cache misses:
+scoring a template on 640x480 frames took 1.5-1.9x less time (bench/track.py; the coarse grid's
+trilinear scoring 1.3-1.7x).
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ import taichi as ti
 
 BLOCK = 8  # voxels per block edge
 BLOCK_VOXELS = BLOCK**3
+CODE_SCALE = 127.0
+"""Nearest codes: TSDF t in [-1, 1] is stored as ``round((t + 1) * CODE_SCALE) + 1`` in 1..255, 0 = unobserved."""
 
 
 def _split_levels(n: int) -> tuple[int, tuple[int, ...]]:
@@ -62,10 +69,13 @@ class VolumeFields:
     """The pointer levels, top first; deactivating them frees the whole volume."""
     ring_blocks: int
     """Blocks per axis addressed by the ring."""
+    code: ti.Field | None = None
+    """Per voxel: the TSDF in 8 bits for nearest-voxel lookups (0 = unobserved), or None."""
 
 
-def allocate_fields(ring_blocks: int, with_color: bool) -> VolumeFields:
-    """Create the sparse fields of a volume with ``ring_blocks`` blocks per axis in its ring."""
+def allocate_fields(ring_blocks: int, with_color: bool, with_codes: bool = False) -> VolumeFields:
+    """Create the sparse fields of a volume with ``ring_blocks`` blocks per axis in its ring (with the
+    8-bit nearest codes when ``with_codes``)."""
     top, pointers = _split_levels(ring_blocks)
     tsdf = ti.field(ti.f32)
     weight = ti.field(ti.f32)
@@ -82,4 +92,7 @@ def allocate_fields(ring_blocks: int, with_color: bool) -> VolumeFields:
     voxels.place(tsdf, weight)
     if with_color:
         voxels.place(color, color_weight)
-    return VolumeFields(tsdf, weight, color, color_weight, stamp, node, tuple(pointer_nodes), ring_blocks)
+    code = ti.field(ti.u8) if with_codes else None
+    if with_codes:
+        node.dense(ti.ijk, BLOCK).place(code)
+    return VolumeFields(tsdf, weight, color, color_weight, stamp, node, tuple(pointer_nodes), ring_blocks, code)

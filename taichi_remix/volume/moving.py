@@ -25,7 +25,7 @@ class MovingVolume(SparseVolume):
 
     def __init__(self, cfg: MovingVolumeConfig, anchor: np.ndarray):
         super().__init__(cfg.voxel_size, cfg.trunc_voxels * cfg.voxel_size, cfg.max_weight,
-                         extent=cfg.size, with_color=False)
+                         extent=cfg.size, with_color=False, nearest_codes=True)
         self.cfg = cfg
         self.recentre_distance = cfg.recentre_distance
         self.size = np.asarray(cfg.size, dtype=np.float64)

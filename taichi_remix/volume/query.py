@@ -12,6 +12,7 @@ import functools
 import taichi as ti
 import torch
 
+from .layout import CODE_SCALE
 from .sparse import SparseVolume
 
 
@@ -54,6 +55,32 @@ def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.templat
         rgb = ti.Vector.zero(real, 3)
         jac = ti.Matrix.zero(real, 3, 3)
     return valid, tsdf, grad, rgb, jac
+
+
+@ti.func
+def trilinear_tsdf(vol: ti.template(), x):
+    """(valid, TSDF) trilinear at world point ``x`` (f32), without gradients: from the 8-bit nearest codes
+    when the volume has them (the TSDF to within 1 / (2 * CODE_SCALE)), else as :func:`trilinear`."""
+    valid = 1
+    tsdf = 0.0
+    if ti.static(vol.nearest_codes):
+        g = x * (1.0 / vol.voxel_size)
+        base = ti.floor(g, ti.i32)
+        f = g - base
+        for c in ti.static(range(8)):
+            off = ti.Vector([(c >> 2) & 1, (c >> 1) & 1, c & 1])
+            code = ti.cast(vol.nearest_code(base + off), ti.i32)
+            w = 1.0
+            for a in ti.static(range(3)):
+                w *= f[a] if off[a] else 1.0 - f[a]
+            tsdf += w * ((code - 1) * (1.0 / CODE_SCALE) - 1.0)
+            if code == 0:
+                valid = 0
+        if not valid:
+            tsdf = 1.0
+    else:
+        valid, tsdf, _grad, _rgb, _jac = trilinear(vol, x, ti.f32, False)
+    return valid, tsdf
 
 
 @functools.cache
@@ -135,12 +162,22 @@ def query(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torch.
 
 @ti.func
 def nearest_tsdf(vol: ti.template(), x):
-    """(observed, TSDF) of the voxel nearest world point ``x``; TSDF 1 where unobserved."""
+    """(observed, TSDF) of the voxel nearest world point ``x``; TSDF 1 where unobserved.
+
+    A volume with nearest codes answers from them (the TSDF to within 1 / (2 * CODE_SCALE)).
+    """
     voxel = ti.round(x / vol.voxel_size, ti.i32)
-    ok = vol.is_observed(voxel)
+    ok = 0
     value = 1.0
-    if ok:
-        value = vol.fields.tsdf[vol.slot(voxel)]
+    if ti.static(vol.nearest_codes):
+        code = ti.cast(vol.nearest_code(voxel), ti.i32)
+        ok = code > 0
+        if ok:
+            value = (code - 1) * (1.0 / CODE_SCALE) - 1.0
+    else:
+        ok = vol.is_observed(voxel)
+        if ok:
+            value = vol.fields.tsdf[vol.slot(voxel)]
     return ok, value
 
 
@@ -163,4 +200,5 @@ def nearest(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torc
     return tsdf, valid.bool()
 
 
-__all__ = ["TrilinearQuery", "nearest", "nearest_tsdf", "query", "query_with_gradients", "trilinear"]
+__all__ = ["TrilinearQuery", "nearest", "nearest_tsdf", "query", "query_with_gradients", "trilinear",
+           "trilinear_tsdf"]

@@ -13,7 +13,7 @@ import numpy as np
 import taichi as ti
 
 from ..errors import UserError
-from .layout import BLOCK, BLOCK_VOXELS, allocate_fields, ring_size_for
+from .layout import BLOCK, BLOCK_VOXELS, CODE_SCALE, allocate_fields, ring_size_for
 
 # Blocks one frame may touch; a 640x480 frame at 1 cm touches well under 20 000.
 MAX_TOUCHED_BLOCKS = 1 << 18
@@ -100,10 +100,13 @@ class SparseVolume:
         extent: metres per axis the ring must address (the window size for a moving volume; the
             default addresses at least +-500 m).
         with_color: also fuse RGB (only inside the truncation band).
+        nearest_codes: also keep the TSDF in 8 bits per voxel for fast nearest-voxel lookups
+            (:func:`~taichi_remix.volume.query.nearest_tsdf`; the volume tracked against).
     """
 
     def __init__(self, voxel_size: float, trunc: float, max_weight: float = math.inf,
-                 extent: tuple[float, float, float] | None = None, with_color: bool = True):
+                 extent: tuple[float, float, float] | None = None, with_color: bool = True,
+                 nearest_codes: bool = False):
         if voxel_size <= 0 or trunc <= 0:
             raise ValueError(f"voxel_size and trunc must be positive, got {voxel_size}, {trunc}")
         self.voxel_size = float(voxel_size)
@@ -114,8 +117,9 @@ class SparseVolume:
         self._extent = extent
         window = [math.ceil(e / self.block_size) + 1 for e in extent]
         self.ring_blocks = ring_size_for(max(window))
-        self.fields = allocate_fields(self.ring_blocks, with_color)
+        self.fields = allocate_fields(self.ring_blocks, with_color, nearest_codes)
         self.with_color = with_color
+        self.nearest_codes = nearest_codes
         self.window_blocks = tuple(min(w, self.ring_blocks) for w in window)
         self._window_lo = ti.Vector.field(3, ti.i32, shape=())
         self._window_size = ti.Vector.field(3, ti.i32, shape=())
@@ -125,7 +129,7 @@ class SparseVolume:
         self._n_touched = ti.field(ti.i32, shape=())
         self._frame_id = 0
         self._last_touched = 0
-        self._voxel_bytes = 8 + (16 if with_color else 0)
+        self._voxel_bytes = 8 + (16 if with_color else 0) + (1 if nearest_codes else 0)
         self.capacity = int(USABLE_FRACTION * TREE_BYTES / (BLOCK_VOXELS * self._voxel_bytes))
         """Blocks this volume may allocate (Taichi crashes beyond TREE_BYTES in one sparse tree)."""
         self._allocated = 0
@@ -161,6 +165,14 @@ class SparseVolume:
         if self.in_window(self.block_of(voxel)):
             ok = self.fields.weight[self.slot(voxel)] > 0  # an unallocated block reads as weight 0
         return ok
+
+    @ti.func
+    def nearest_code(self, voxel):
+        """The 8-bit code of world voxel ``voxel`` (0 where unobserved or outside the window)."""
+        code = ti.cast(0, ti.u8)
+        if self.in_window(self.block_of(voxel)):
+            code = self.fields.code[self.slot(voxel)]  # an unallocated block reads as 0
+        return code
 
     # ----- integration ------------------------------------------------------------------------------
     def integrate(self, depth, rgb, intrinsics, pose: np.ndarray, sign: int = 1) -> int:
@@ -290,6 +302,16 @@ class SparseVolume:
     @ti.func
     def _fuse(self, s, obs, sign):
         self._average(self.fields.tsdf, self.fields.weight, s, obs, sign, 1.0)
+        if ti.static(self.nearest_codes):
+            self._write_code(s)
+
+    @ti.func
+    def _write_code(self, s):
+        """Refresh the 8-bit code of voxel slot ``s`` from its TSDF and weight."""
+        code = 0
+        if self.fields.weight[s] > 0:
+            code = ti.cast(ti.round((ti.math.clamp(self.fields.tsdf[s], -1.0, 1.0) + 1.0) * CODE_SCALE), ti.i32) + 1
+        self.fields.code[s] = ti.cast(code, ti.u8)
 
     @ti.func
     def _fuse_color(self, s, c, sign):
@@ -342,6 +364,8 @@ class SparseVolume:
             s = self.slot(voxel)  # writing allocates the block
             self.fields.tsdf[s] = tsdf[k, i, j, l]
             self.fields.weight[s] = weight[k, i, j, l]
+            if ti.static(self.nearest_codes):
+                self._write_code(s)
             if ti.static(self.with_color):
                 for a in ti.static(range(3)):
                     self.fields.color[s][a] = color[k, i, j, l, a]
@@ -371,7 +395,7 @@ class SparseVolume:
     # ----- checkpoints ------------------------------------------------------------------------------
     def _init_args(self) -> tuple:
         """The constructor arguments that rebuild this volume (empty)."""
-        return (self.voxel_size, self.trunc, self.max_weight, self._extent, self.with_color)
+        return (self.voxel_size, self.trunc, self.max_weight, self._extent, self.with_color, self.nearest_codes)
 
     def __getstate__(self) -> dict:
         """A volume pickles as its constructor arguments, window, frame counter and raw blocks (the
