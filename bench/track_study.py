@@ -11,12 +11,14 @@ folders (``FOLDER@N``: its first N frames).
     python bench/track_study.py --seq room:0:kinect:320x240:60 --variant lite --variant "cv=tracking.constant_velocity=true"
     python bench/track_study.py --json study.json
 
-A variant is ``name=key=value[,key=value...]`` (or a name of :data:`VARIANTS`).
+A variant is ``name=key=value[,key=value...]`` (or a name of :data:`VARIANTS`); a value may be a list,
+``s16=tracking.pixel_strides=[32,16,16]``.
 """
 
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -76,7 +78,7 @@ def parse_variant(text: str) -> tuple[str, list[str]]:
     if text in VARIANTS:
         return text, VARIANTS[text]
     name, _, sets = text.partition("=")
-    return name, [s for s in sets.split(",") if s]
+    return name, [s for s in re.split(r",(?=[\w.]+=)", sets) if s]  # commas inside a value (a list) stay
 
 
 def main() -> None:

@@ -48,6 +48,35 @@ def test_tracking_recovers_the_next_pose_from_the_previous_one(sequence, tmp_pat
     assert errors[:, 2].mean() < 0.5 * errors[:, 0].mean()  # better than not moving at all
 
 
+def test_the_search_stops_once_it_stops_gaining_without_losing_accuracy(sequence, tmp_path):
+    from taichi_remix.tracking.tracker import Tracker
+    from taichi_remix.volume.moving import MovingVolume
+
+    frames = list(sequence)
+    runs = {}
+    for early in (False, True):
+        cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[1024, 512, 256]",
+                                                          "tracking.templates_per_size=1",
+                                                          "moving_volume.voxel_size=0.02",
+                                                          f"tracking.early_stop={str(early).lower()}"])
+        volume = MovingVolume(cfg.moving_volume, frames[0].gt_pose[:3, 3])
+        for f in frames[:6]:
+            volume.integrate(f.depth, f.rgb, f.intrinsics, f.gt_pose)
+        tracker = Tracker(cfg.tracking, template_cache=tmp_path)
+        rows = []
+        for prev, cur in zip(frames[5:], frames[6:]):
+            result = tracker.track(cur, volume, prev.gt_pose)
+            rows.append((result.iterations, *pose_error(result.pose, cur.gt_pose)))
+            volume.integrate(cur.depth, cur.rgb, cur.intrinsics, result.pose)
+        runs[early] = np.array(rows)
+    print("iterations, cm, deg (all iterations / early stop):", np.round(runs[False] * [1, 100, 1], 2).tolist(),
+          np.round(runs[True] * [1, 100, 1], 2).tolist())
+    assert (runs[False][:, 0] == cfg.tracking.iterations).all()
+    assert runs[True][:, 0].mean() < 0.6 * cfg.tracking.iterations
+    assert runs[True][:, 1].max() < 0.01 and runs[True][:, 2].max() < 0.5
+    assert runs[True][:, 1].mean() < runs[False][:, 1].mean() + 0.001  # within a millimetre of the full search
+
+
 def test_a_5cm_5deg_offset_is_recovered_within_5mm_and_half_a_degree(tmp_path):
     from taichi_remix.geometry import so3_exp
     from taichi_remix.tracking.tracker import Tracker

@@ -17,8 +17,11 @@ TSDF finish the search (:mod:`.refine`: nearest-voxel scores cannot resolve belo
 search's last steps jitter with the depth noise); a frame whose start or result fits badly is searched
 again from its start against the coarse grid, whose 20 cm band still sees offsets beyond the fine
 volume's 3 cm, and only a better result is kept; the
-flag and coarse-stage thresholds follow the running noise floor instead of a fixed 0.5; and a result
-worse than the start keeps the start.
+flag and coarse-stage thresholds follow the running noise floor instead of a fixed 0.5; a result
+worse than the start keeps the start; and the search stops once ``stop_patience`` iterations in a row
+gained nothing on the frame's fixed check points, keeping the pose that fits them best (the paper runs
+all ``iterations``; lite's 11 took 530 ms per 640x480 frame on 2 cores, mostly after the swarm had
+stopped gaining).
 """
 
 from collections import deque

@@ -31,6 +31,21 @@ CODE_SCALE = 127.0
 """Nearest codes: TSDF t in [-1, 1] is stored as ``round((t + 1) * CODE_SCALE) + 1`` in 1..255, 0 = unobserved."""
 
 
+@ti.func
+def encode_tsdf(tsdf, weight):
+    """The 8-bit nearest code of a voxel's TSDF (0 where its weight is 0: unobserved)."""
+    code = 0
+    if weight > 0:
+        code = ti.cast(ti.round((ti.math.clamp(tsdf, -1.0, 1.0) + 1.0) * CODE_SCALE), ti.i32) + 1
+    return ti.cast(code, ti.u8)
+
+
+@ti.func
+def decode_tsdf(code):
+    """The TSDF of a nonzero nearest code (as an i32), to within 1 / (2 * CODE_SCALE)."""
+    return (code - 1) * (1.0 / CODE_SCALE) - 1.0
+
+
 def _split_levels(n: int) -> tuple[int, tuple[int, ...]]:
     """(dense top size, pointer sizes) per axis whose product is the ring size ``n`` (a power of two)."""
     if n < 16 or n & (n - 1):

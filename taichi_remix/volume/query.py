@@ -12,7 +12,7 @@ import functools
 import taichi as ti
 import torch
 
-from .layout import CODE_SCALE
+from .layout import decode_tsdf
 from .sparse import SparseVolume
 
 
@@ -60,7 +60,7 @@ def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.templat
 @ti.func
 def trilinear_tsdf(vol: ti.template(), x):
     """(valid, TSDF) trilinear at world point ``x`` (f32), without gradients: from the 8-bit nearest codes
-    when the volume has them (the TSDF to within 1 / (2 * CODE_SCALE)), else as :func:`trilinear`."""
+    when the volume has them (the TSDF to within 1 / (2 * ``CODE_SCALE``)), else as :func:`trilinear`."""
     valid = 1
     tsdf = 0.0
     if ti.static(vol.nearest_codes):
@@ -73,7 +73,7 @@ def trilinear_tsdf(vol: ti.template(), x):
             w = 1.0
             for a in ti.static(range(3)):
                 w *= f[a] if off[a] else 1.0 - f[a]
-            tsdf += w * ((code - 1) * (1.0 / CODE_SCALE) - 1.0)
+            tsdf += w * decode_tsdf(code)
             if code == 0:
                 valid = 0
         if not valid:
@@ -164,7 +164,7 @@ def query(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torch.
 def nearest_tsdf(vol: ti.template(), x):
     """(observed, TSDF) of the voxel nearest world point ``x``; TSDF 1 where unobserved.
 
-    A volume with nearest codes answers from them (the TSDF to within 1 / (2 * CODE_SCALE)).
+    A volume with nearest codes answers from them (the TSDF to within 1 / (2 * ``CODE_SCALE``)).
     """
     voxel = ti.round(x / vol.voxel_size, ti.i32)
     ok = 0
@@ -173,7 +173,7 @@ def nearest_tsdf(vol: ti.template(), x):
         code = ti.cast(vol.nearest_code(voxel), ti.i32)
         ok = code > 0
         if ok:
-            value = (code - 1) * (1.0 / CODE_SCALE) - 1.0
+            value = decode_tsdf(code)
     else:
         ok = vol.is_observed(voxel)
         if ok:

@@ -13,7 +13,7 @@ import numpy as np
 import taichi as ti
 
 from ..errors import UserError
-from .layout import BLOCK, BLOCK_VOXELS, CODE_SCALE, allocate_fields, ring_size_for
+from .layout import BLOCK, BLOCK_VOXELS, allocate_fields, encode_tsdf, ring_size_for
 
 # Blocks one frame may touch; a 640x480 frame at 1 cm touches well under 20 000.
 MAX_TOUCHED_BLOCKS = 1 << 18
@@ -245,7 +245,11 @@ class SparseVolume:
                         # De-integration visits only blocks that exist: reading stamp of an
                         # inactive block would not allocate, but atomic_max would.
                         if allocate or ti.is_active(self.fields.block_snode, bslot):
-                            old = ti.atomic_max(self.fields.stamp[bslot], frame_id)
+                            # A plain read first: neighbouring pixels mostly find their block already
+                            # stamped, and an atomic on every one bounces the cache line between threads.
+                            old = frame_id
+                            if self.fields.stamp[bslot] != frame_id:
+                                old = ti.atomic_max(self.fields.stamp[bslot], frame_id)
                             if old != frame_id:
                                 k = ti.atomic_add(self._n_touched[None], 1)
                                 if k < MAX_TOUCHED_BLOCKS:
@@ -287,31 +291,28 @@ class SparseVolume:
 
     @ti.func
     def _average(self, value: ti.template(), weight: ti.template(), s, obs, sign, empty):
-        """Add (sign > 0) or remove one observation to the running average ``value`` of weight ``weight``."""
+        """Add (sign > 0) or remove one observation to the running average ``value`` of weight ``weight``;
+        returns the new value and weight."""
         w = weight[s]
+        v = value[s]
         if sign > 0:
-            value[s] = (value[s] * w + obs) / (w + 1.0)
-            weight[s] = ti.min(w + 1.0, self.max_weight)
+            v = (v * w + obs) / (w + 1.0)
+            w = ti.min(w + 1.0, self.max_weight)
         elif w > 1.0:
-            value[s] = (value[s] * w - obs) / (w - 1.0)
-            weight[s] = w - 1.0
+            v = (v * w - obs) / (w - 1.0)
+            w = w - 1.0
         else:
-            value[s] = empty
-            weight[s] = 0.0
+            v = empty
+            w = 0.0
+        value[s] = v
+        weight[s] = w
+        return v, w
 
     @ti.func
     def _fuse(self, s, obs, sign):
-        self._average(self.fields.tsdf, self.fields.weight, s, obs, sign, 1.0)
+        tsdf, weight = self._average(self.fields.tsdf, self.fields.weight, s, obs, sign, 1.0)
         if ti.static(self.nearest_codes):
-            self._write_code(s)
-
-    @ti.func
-    def _write_code(self, s):
-        """Refresh the 8-bit code of voxel slot ``s`` from its TSDF and weight."""
-        code = 0
-        if self.fields.weight[s] > 0:
-            code = ti.cast(ti.round((ti.math.clamp(self.fields.tsdf[s], -1.0, 1.0) + 1.0) * CODE_SCALE), ti.i32) + 1
-        self.fields.code[s] = ti.cast(code, ti.u8)
+            self.fields.code[s] = encode_tsdf(tsdf, weight)
 
     @ti.func
     def _fuse_color(self, s, c, sign):
@@ -365,7 +366,7 @@ class SparseVolume:
             self.fields.tsdf[s] = tsdf[k, i, j, l]
             self.fields.weight[s] = weight[k, i, j, l]
             if ti.static(self.nearest_codes):
-                self._write_code(s)
+                self.fields.code[s] = encode_tsdf(tsdf[k, i, j, l], weight[k, i, j, l])
             if ti.static(self.with_color):
                 for a in ti.static(range(3)):
                     self.fields.color[s][a] = color[k, i, j, l, a]
