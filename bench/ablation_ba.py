@@ -86,7 +86,7 @@ def track_scene(args) -> tuple[np.ndarray, set[int]]:
     from taichi_remix.backend import init_backend
 
     init_backend("cpu")
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.geometry import se3_exp
     from taichi_remix.pipeline import ExplicitPipeline
 
@@ -112,7 +112,7 @@ def run_variant(args, poses, ok, mode: str, k: float) -> tuple[float, str]:
     from taichi_remix.backend import init_backend
 
     init_backend("cpu")
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.slam import Reconstruction
 
     path, frames = _frames(args)

@@ -37,7 +37,7 @@ def main() -> None:
     from taichi_remix.backend import init_backend
 
     backend = init_backend("cpu")
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
     from taichi_remix.io.sequence import open_sequence
     from taichi_remix.mapping.field import MixedField

@@ -36,7 +36,7 @@ def main() -> None:
     init_backend("cpu", threads=args.threads)
     import torch
 
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.io.sequence import open_sequence
     from taichi_remix.mapping.field import MixedField
     from taichi_remix.mapping.keyframes import KeyframeDatabase

@@ -77,7 +77,7 @@ def main() -> None:
         print(f"warning: load average {os.getloadavg()[0]:.1f} before the run: other processes skew the times",
               file=sys.stderr)
 
-    from taichi_remix.config import dataset_config_for
+    from taichi_remix.config_files import dataset_config_for
     from taichi_remix.io.sequence import detect_layout
 
     config = dataset_config_for(detect_layout(seq), Path(seq)) or "full"  # Open3D at its voxel and truncation

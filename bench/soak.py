@@ -51,7 +51,7 @@ def frames(args):
 def soak(path: str, args) -> dict:
     """Run one path over every frame; the memory and block samples."""
     from taichi_remix.backend import init_backend
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.slam import Reconstruction
 
     init_backend("cpu", args.threads)

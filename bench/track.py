@@ -47,7 +47,7 @@ OPEN3D_TRUNC = 8.0
 
 
 def load_cfg(args):
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
 
     return load_config(preset=args.preset, config=args.config, overrides=args.set)
 
@@ -261,7 +261,7 @@ def main() -> None:
 
     args.seq = args.seq or synthetic(args)
     if args.config is None:
-        from taichi_remix.config import dataset_config_for
+        from taichi_remix.config_files import dataset_config_for
         from taichi_remix.io.sequence import detect_layout
 
         args.config = dataset_config_for(detect_layout(args.seq), Path(args.seq))

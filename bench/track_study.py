@@ -59,7 +59,7 @@ def run_cell(worker: str, folder: str, frames: int, sets: list[str], preset: str
     cmd = [sys.executable, str(HERE / "track.py"), "--worker", worker, "--seq", folder, "--threads", str(threads),
            "--preset", preset, "--out", tempfile.mkdtemp(prefix="track-study-"), "--o3d-blocks", "10000",
            "--frames", str(frames or 10**9)]
-    from taichi_remix.config import dataset_config_for
+    from taichi_remix.config_files import dataset_config_for
     from taichi_remix.io.sequence import detect_layout
 
     config = dataset_config_for(detect_layout(folder), Path(folder))

@@ -129,7 +129,7 @@ def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, residu
              preset: str | None, config_file: str | None, overrides: tuple[str, ...],
              seq_options: dict[str, Any]) -> _Run:
     from taichi_remix.backend import init_backend
-    from taichi_remix.config import dataset_config_for, load_config, write_config
+    from taichi_remix.config_files import dataset_config_for, load_config, write_config
     from taichi_remix.errors import UserError
     from taichi_remix.run_folder import make_run_dir, write_record
     from taichi_remix.slam import Reconstruction
@@ -154,7 +154,7 @@ def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, residu
 
 def _resumed_run(ctx: click.Context, folder: Path, seq: Path | None) -> _Run:
     from taichi_remix.backend import init_backend
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.errors import UserError, notice
     from taichi_remix.run_folder import read_record
     from taichi_remix.slam import Reconstruction

@@ -107,7 +107,7 @@ def synth(out: Path, scene: str, frames: int, width: int, height: int, noise: st
 @config_options
 def config(preset: str | None, config_file: str | None, overrides: tuple[str, ...]) -> None:
     """Print the resolved configuration, each value with its meaning."""
-    from taichi_remix.config import format_config, load_config
+    from taichi_remix.config_files import format_config, load_config
 
     cfg = load_config(preset, config_file, overrides)
     click.echo(format_config(cfg, header=f"preset {preset or 'default'}, config {config_file or 'none'}"),

@@ -95,7 +95,7 @@ def frame_ranges(indices: list[int]) -> list[list[int]]:
 
 def config_hash(cfg: Config) -> str:
     """A short SHA-256 of the resolved config's values (equal configs, equal hashes)."""
-    from .config import config_to_dict
+    from .config_files import config_to_dict
 
     text = json.dumps(config_to_dict(cfg), sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -5,8 +5,8 @@ import typing
 
 import pytest
 
-from taichi_remix.config import (Config, available_configs, config_to_dict, field_docs, format_config,
-                                 load_config, write_config)
+from taichi_remix.config import Config, field_docs
+from taichi_remix.config_files import available_configs, config_to_dict, format_config, load_config, write_config
 from taichi_remix.errors import UserError
 
 

@@ -10,7 +10,7 @@ from evo.tools import file_interface
 from small_runs import SMALL_MAPPING, SMALL_SEARCH
 from taichi_remix.cli.main import cli
 
-from taichi_remix.config import load_config
+from taichi_remix.config_files import load_config
 from taichi_remix.run_folder import config_hash
 from taichi_remix.synth import generate
 

@@ -6,7 +6,7 @@ import trimesh
 from click.testing import CliRunner
 
 from taichi_remix.cli.main import cli
-from taichi_remix.config import load_config
+from taichi_remix.config_files import load_config
 from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
 from taichi_remix.synth import generate, rebuild_scene
 

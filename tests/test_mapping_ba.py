@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from taichi_remix.config import load_config
+from taichi_remix.config_files import load_config
 from taichi_remix.geometry import se3_exp
 
 # Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from taichi_remix.config import load_config
+from taichi_remix.config_files import load_config
 from taichi_remix.io.sequence import open_sequence
 from taichi_remix.synth import generate
 

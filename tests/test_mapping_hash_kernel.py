@@ -49,7 +49,7 @@ def test_table_only_backward_leaves_points_without_gradient():
 
 
 def test_the_run_config_selects_the_kernel():
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.mapping.field import MixedField
     from taichi_remix.mapping.hash_kernel import taichi_hash_interp
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from taichi_remix.config import load_config
+from taichi_remix.config_files import load_config
 from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
 from taichi_remix.io.sequence import open_sequence
 from taichi_remix.synth import generate

@@ -38,7 +38,7 @@ def test_tracked_run_writes_the_trajectory_and_stays_on_ground_truth(tmp_path, t
 @pytest.mark.slow
 def test_200_noisy_frames_are_tracked_within_2cm(tmp_path, taichi_release_backend):
     """The issue's acceptance run: 200 frames at 320x240 with Kinect-like noise, default (full) tracking."""
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.eval.ate import ate
     from taichi_remix.io.sequence import open_sequence
     from taichi_remix.pipeline import ExplicitPipeline

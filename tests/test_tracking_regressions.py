@@ -17,7 +17,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.forked]
 
 @pytest.mark.parametrize("scene,seed", [("apartment", 2), ("room", 2)])
 def test_noisy_sequence_is_tracked_under_1cm_without_flags(tmp_path, taichi_release_backend, scene, seed):
-    from taichi_remix.config import load_config
+    from taichi_remix.config_files import load_config
     from taichi_remix.eval.ate import ate
     from taichi_remix.io.sequence import open_sequence
     from taichi_remix.pipeline import ExplicitPipeline

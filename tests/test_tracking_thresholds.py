@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from scenes import SMALL, colour_image, plane_depth
-from taichi_remix.config import load_config
+from taichi_remix.config_files import load_config
 from taichi_remix.io.frame import Frame
 
 pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]

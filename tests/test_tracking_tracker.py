@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from taichi_remix.config import load_config
+from taichi_remix.config_files import load_config
 from taichi_remix.geometry import invert, so3_log
 from taichi_remix.io.sequence import open_sequence
 from taichi_remix.synth import generate
