@@ -37,7 +37,9 @@ VARIANTS = {
     "edges": ["tracking.edge_jump=0.05"],
     "cut3m": ["tracking.max_depth=3.0"],
     "const-vel": ["tracking.constant_velocity=true"],
-    "noise-w": ["tracking.noise_weights=true"],
+    "no-noise-w": ["tracking.noise_weights=false"],
+    "no-photometric": ["tracking.photometric_weight=0"],
+    "photometric1": ["tracking.photometric_weight=1"],
 }
 SEQUENCES = ["room:0:kinect:320x240:120", "room:2:kinect:320x240:120", "apartment:0:kinect:320x240:120",
              "apartment:2:kinect:320x240:120", "hall:0:none:320x240:120", "hall:0:kinect:320x240:120",

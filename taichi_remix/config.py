@@ -46,9 +46,11 @@ class TrackingConfig:
     edge_jump: float = math.inf
     """Skip pixels on depth edges: a neighbour 2 px away differs by more than this fraction of the
     depth per pixel (inf = keep them)."""
-    noise_weights: bool = False
-    """Weight each tracked point by 1 / sigma(z) of ``sensor.depth_sigma`` (near points count more). Off:
-    it wins on the deep hall (13.5 -> 3.6 cm) but lost the camera after a 20-frame gap of missing depth."""
+    noise_weights: bool = True
+    """Weight each tracked point by 1 / sigma(z) of ``sensor.depth_sigma`` (near points count more; the
+    volume's own error, voxel / sqrt(12), is added in quadrature), in the search, its check points and the
+    refinement alike. Kinect v1 noise at 4-5 m exceeds the 3 cm truncation, and unweighted far points
+    outvoted the near ones on the deep hall (no effect where ``depth_sigma`` is zero, e.g. Replica)."""
     lost_point_cost: float = 1.0
     """A point a candidate pose moves off the observed voxels counts as this many fully truncated ones.
     1 lags behind the motion by about 6 % (new content is unobserved at the true pose); 0 let a search
@@ -69,6 +71,10 @@ class TrackingConfig:
     """Converged: this many iterations in a row gained nothing."""
     refine_iterations: int = 10
     """Gauss-Newton steps on the trilinear TSDF after the search (sub-voxel accuracy; 0 = off)."""
+    photometric_weight: float = 0.1
+    """Weight of the grey-level residuals against the previous frame in that refinement (0 = off): they
+    see the motions a depth fit cannot (a textured floor under walls beyond the sensor's precision: a
+    sideways shift and a yaw the TSDF fit of the deep hall could not tell apart)."""
     coarse_stage_level: float = 0.5
     """Search the coarse grid first when the start pose fits this far from the noise floor towards 1."""
     coarse_iterations: int = 10

@@ -11,6 +11,7 @@ With ``ground_truth=True`` (``fuse --poses gt``) nothing is tracked: every frame
 ground-truth pose, and a frame without one is reported (``ok`` false) and not fused.
 """
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -65,8 +66,9 @@ class ExplicitPipeline:
     def from_config(cls, cfg: Config, ground_truth: bool = False, fine: bool = True) -> "ExplicitPipeline":
         """The pipeline of ``cfg``; ``fine``: keep the fine fusion volume (the explicit mesh)."""
         sigma = cfg.sensor.depth_sigma if cfg.tracking.noise_weights else (0.0, 0.0, 0.0)
-        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), Tracker(cfg.tracking, depth_sigma=sigma),
-                   ground_truth=ground_truth)
+        # a nearest-voxel lookup is off by up to half a voxel: a uniform error of sd voxel / sqrt(12)
+        tracker = Tracker(cfg.tracking, depth_sigma=sigma, map_sigma=cfg.moving_volume.voxel_size / math.sqrt(12))
+        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), tracker, ground_truth=ground_truth)
 
     def _initial_pose(self) -> np.ndarray:
         last = self.good_poses[-1]
@@ -99,6 +101,7 @@ class ExplicitPipeline:
             if self.lost_since is not None:
                 self._fill_gap(tracked)
             self.good_poses.append(pose)
+            self.tracker.remember(frame, pose)
             with section("fusion"):
                 with section("moving volume"):
                     self.moving.follow(pose[:3, 3])

@@ -5,6 +5,10 @@
   deep stretches disagreed with the next frame by a quarter truncation: 8.8 cm ATE before.
 - room, seed 2: noise alone scored above the fixed flag threshold of 0.5, 98 of 120 frames were flagged
   and not fused, and the camera walked away from the map: 33 cm ATE before.
+- hall, seed 0 (median depth 3.3-3.9 m, a grazing floor, walls 5-6 m away): a sideways shift and a yaw
+  left the TSDF fit almost unchanged, so each frame settled up to 1-2 cm along that valley, and the
+  unweighted far points (Kinect v1 noise beyond the 3 cm truncation) outvoted the near ones: 21.6 cm
+  ATE before noise weights and the photometric term.
 """
 
 import numpy as np
@@ -15,7 +19,7 @@ from taichi_remix.synth import generate
 pytestmark = [pytest.mark.slow, pytest.mark.forked]
 
 
-@pytest.mark.parametrize("scene,seed", [("apartment", 2), ("room", 2)])
+@pytest.mark.parametrize("scene,seed", [("apartment", 2), ("room", 2), ("hall", 0)])
 def test_noisy_sequence_is_tracked_under_1cm_without_flags(tmp_path, taichi_release_backend, scene, seed):
     from taichi_remix.config_files import load_config
     from taichi_remix.eval.ate import ate

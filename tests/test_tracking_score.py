@@ -38,7 +38,7 @@ def test_scores_match_numpy_reference(volume):
     points = backproject(scene_depth(TRUE_POSE), SMALL)[::7]
     rows = build_template(64, 0)
     size = np.array([0.02, 0.02, 0.02, 0.01, 0.01, 0.01])
-    fitness, counts = score_particles(volume, points, TRUE_POSE, rows, size)
+    fitness, counts, _ = score_particles(volume, points, TRUE_POSE, rows, size)
     for k, T in enumerate(particle_poses(TRUE_POSE, rows, size)):
         world = torch.tensor(points @ T[:3, :3].T + T[:3, 3], dtype=torch.float32)
         tsdf, valid = nearest(volume, world)
@@ -55,7 +55,7 @@ def test_a_particle_that_sees_nothing_never_wins(volume):
 
     points = backproject(scene_depth(TRUE_POSE), SMALL)[::7]
     far_away = np.array([[0, 0, 0, 0, 0, 0], [1.0, 0, 0, 0, 0, 0]], np.float32)
-    fitness, counts = score_particles(volume, points, TRUE_POSE, far_away, np.array([100.0, 0, 0, 0, 0, 0]))
+    fitness, counts, _ = score_particles(volume, points, TRUE_POSE, far_away, np.array([100.0, 0, 0, 0, 0, 0]))
     assert counts[1] == 0 and np.isinf(fitness[1]) and counts[0] > 0
 
 
@@ -71,18 +71,25 @@ def test_particle_poses_compose_translation_and_left_rotation():
     np.testing.assert_allclose(T[:3, :3], dR @ TRUE_POSE[:3, :3], atol=1e-12)
 
 
-@pytest.mark.parametrize("scale,max_advanced", [(1.0, 200), (0.3, 200), (0.3, 5), (3.0, 1000)])
-def test_advanced_set_matches_scoring_every_particle(volume, scale, max_advanced):
+@pytest.mark.parametrize("scale,max_advanced,weighted", [(1.0, 200, False), (0.3, 200, False), (0.3, 5, False),
+                                                         (3.0, 1000, False), (1.0, 200, True), (3.0, 1000, True)])
+def test_advanced_set_matches_scoring_every_particle(volume, scale, max_advanced, weighted):
     from taichi_remix.tracking.score import CHUNK, advanced_particles, penalise_lost_points, score_particles
 
     points = backproject(scene_depth(TRUE_POSE), SMALL)[::3]
+    weights = None
+    if weighted:  # near points count more, as with noise weights
+        weights = (1.0 / points[:, 2] ** 2).astype(np.float32)
+        weights /= weights.mean()
     rows = build_template(3 * CHUNK, 0)  # several chunks, so the stop after max_advanced is exercised
     size = scale * np.array([0.01, 0.01, 0.01, 0.005, 0.005, 0.005])
     start = TRUE_POSE @ se3_exp(np.array([0.004, 0.0, -0.003, 0.0, 0.002, 0.0]))
-    fitness, counts = score_particles(volume, points, start, rows, size)
-    penalised = penalise_lost_points(fitness, counts, counts[0], 0.7)
-    expected = np.flatnonzero((penalised < penalised[0]) & (2 * counts >= counts[0]))[:max_advanced]
-    ref, idx, fit = advanced_particles(volume, points, start, rows, size, max_advanced, 0.7)
+    fitness, counts, mass = score_particles(volume, points, start, rows, size, weights=weights)
+    if not weighted:
+        np.testing.assert_array_equal(mass, counts)
+    penalised = penalise_lost_points(fitness, mass, mass[0], 0.7)
+    expected = np.flatnonzero((penalised < penalised[0]) & (2 * mass >= mass[0]))[:max_advanced]
+    ref, idx, fit = advanced_particles(volume, points, start, rows, size, max_advanced, 0.7, weights=weights)
     assert len(expected) > 0, "the case must have improving particles"
     assert ref == pytest.approx(float(fitness[0]), rel=1e-6)
     np.testing.assert_array_equal(idx, expected)

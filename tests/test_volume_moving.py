@@ -128,8 +128,8 @@ def test_codes_score_like_the_float_tsdf_and_clear_on_deintegration():
     rows = build_template(256, 0)
     size = np.array([0.05, 0.05, 0.05, 0.02, 0.02, 0.02])
     for interpolate in (False, True):
-        f_plain, c_plain = score_particles(plain, points, pose, rows, size, interpolate)
-        f_coded, c_coded = score_particles(coded, points, pose, rows, size, interpolate)
+        f_plain, c_plain, _ = score_particles(plain, points, pose, rows, size, interpolate)
+        f_coded, c_coded, _ = score_particles(coded, points, pose, rows, size, interpolate)
         np.testing.assert_array_equal(c_coded, c_plain)
         seen = c_plain > 0
         assert seen.sum() > 200

@@ -98,7 +98,15 @@ class FramePoints:
         ``stride`` is the pixel stride at 640 pixels of width, scaled to the frame's width, so a frame
         yields about as many points as the paper's 640x480 frames at any resolution.
         """
-        step = max(1, round(stride * self.width / 640))
-        o = offset % step
+        step, o = self._grid(stride, offset)
         keep = self.mask[o::step, o::step]
         return self.rays[o::step, o::step][keep] * self.depth[o::step, o::step][keep, None]
+
+    def values(self, image: np.ndarray, stride: int, offset: int) -> np.ndarray:
+        """``image`` [H, W] at the pixels of :meth:`sample` with the same ``stride`` and ``offset``, in its order."""
+        step, o = self._grid(stride, offset)
+        return image[o::step, o::step][self.mask[o::step, o::step]]
+
+    def _grid(self, stride: int, offset: int) -> tuple[int, int]:
+        step = max(1, round(stride * self.width / 640))
+        return step, offset % step

@@ -6,9 +6,15 @@ particles). A few Gauss-Newton steps that minimise the Huber cost of the triline
 points, with its analytic gradient, use every point at once: on noisy frames they reach the noise
 floor that the search only wanders around.
 
+With a :class:`~.photometric.PhotometricReference`, the cost adds ``photometric_weight`` times the mean
+Huber cost of the points' grey-level residuals against the previous frame (in units of ``grey_sigma``),
+which pins the directions the TSDF cannot see.
+
 The update has the tracker's convention: translation added, rotation left-multiplied about the camera
 centre, so a world point ``x = R p + t`` moves by ``delta + omega x (R p)``.
 """
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -16,34 +22,86 @@ import torch
 from ..geometry import so3_exp
 from ..volume.query import query_with_gradients
 from ..volume.sparse import SparseVolume
+from .photometric import PhotometricReference
 
 
 MAX_RETRIES = 4
+LOST_GREY = 3.0
+"""A point the reference frame stops seeing costs as much as a grey-level residual of this many sigmas."""
 
 
-def _residuals(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray):
-    """(rotated points R p [M, 3], TSDF [M], gradient [M, 3], valid [M]) at ``pose``."""
-    rotated = points_cam @ pose[:3, :3].T
-    world = torch.from_numpy(np.ascontiguousarray(rotated + pose[:3, 3], dtype=np.float32))
-    tsdf, grad, _, _, valid = query_with_gradients(volume, world)
-    return rotated, tsdf.numpy().astype(np.float64), grad.numpy().astype(np.float64), valid.numpy()
+@dataclass(frozen=True)
+class Photometric:
+    """The grey-level term of the refinement: the points' grey levels and the frame they are compared to."""
+
+    reference: PhotometricReference
+    values: np.ndarray
+    """[M] grey levels of the refined points (blurred like the reference's)."""
+    weight: float
+    """Weight of the term's mean Huber cost beside the TSDF term's."""
+    sigma: float = 0.02
+    """Grey-level residual that counts as one unit (noise and interpolation of [0, 1] grey levels)."""
+    huber: float = 1.0
+    """Huber threshold in units of ``sigma``."""
 
 
-def _cost(tsdf: np.ndarray, valid: np.ndarray, reference: float, huber: float, lost_cost: float = 1.0,
-          weights: np.ndarray | None = None) -> float:
-    """Weighted mean Huber cost; the weight lost relative to ``reference`` (the weight of the points valid
-    at the start) adds ``lost_cost`` times the cost of a fully truncated point (as in the search)."""
-    w = np.ones(len(tsdf)) if weights is None else weights
-    r = np.abs(tsdf[valid])
-    rho = np.where(r < huber, 0.5 * r * r, huber * (r - 0.5 * huber))
-    kept = float(w[valid].sum())
-    lost = lost_cost * max(reference - kept, 0.0)
-    return float(((w[valid] * rho).sum() + lost * huber * (1.0 - 0.5 * huber)) / max(kept + lost, 1e-12))
+def _huber(r: np.ndarray, huber: float) -> np.ndarray:
+    r = np.abs(r)
+    return np.where(r < huber, 0.5 * r * r, huber * (r - 0.5 * huber))
+
+
+class _Terms:
+    """The refinement's cost at a pose, and its Gauss-Newton system (``H``, ``b``)."""
+
+    def __init__(self, volume: SparseVolume, points: np.ndarray, pose: np.ndarray, huber: float, lost_cost: float,
+                 w2: np.ndarray, photometric: Photometric | None, reference: tuple[float, int] | None = None):
+        rotated = points @ pose[:3, :3].T
+        world = rotated + pose[:3, 3]
+        tsdf, grad, _, _, valid = query_with_gradients(volume, torch.from_numpy(world.astype(np.float32)))
+        tsdf, grad, valid = tsdf.numpy().astype(np.float64), grad.numpy().astype(np.float64), valid.numpy()
+        kept = float(w2[valid].sum())
+        self.reference = (kept, 0) if reference is None else reference
+        lost = lost_cost * max(self.reference[0] - kept, 0.0)
+        norm = max(kept + lost, 1e-12)
+        self.cost = float(((w2[valid] * _huber(tsdf[valid], huber)).sum() + lost * huber * (1.0 - 0.5 * huber)) / norm)
+        use = valid & (np.abs(tsdf) < 1.0)
+        g, r = grad[use], tsdf[use]
+        J = np.concatenate([g, np.cross(rotated[use], g)], axis=1)  # d tsdf / d (delta, omega)
+        w = w2[use] * huber / np.maximum(np.abs(r), huber)  # Huber weights: 1 inside the threshold
+        self.H = J.T @ (w[:, None] * J) / norm
+        self.b = J.T @ (w * r) / norm
+        self.usable = int(use.sum())
+        if photometric is not None:
+            pm = photometric
+            r, J, seen = pm.reference.residuals(rotated, world, pm.values)
+            n_seen = int(seen.sum())
+            if reference is None:
+                self.reference = (kept, n_seen)
+            n_ref = max(self.reference[1], n_seen, 1)
+            r, J = r[seen] / pm.sigma, J[seen] / pm.sigma
+            rho = _huber(r, pm.huber).sum() + (n_ref - n_seen) * _huber(np.array([LOST_GREY]), pm.huber)[0]
+            self.cost += pm.weight * float(rho) / n_ref
+            w = pm.weight * pm.huber / np.maximum(np.abs(r), pm.huber) / n_ref
+            self.H = self.H + J.T @ (w[:, None] * J)
+            self.b = self.b + J.T @ (w * r)
+
+
+def refinement_costs(volume: SparseVolume, points_cam: np.ndarray, poses: list[np.ndarray], huber: float = 0.3,
+                     lost_cost: float = 1.0, weights: np.ndarray | None = None,
+                     photometric: Photometric | None = None) -> list[float]:
+    """The cost :func:`refine_pose` minimises at each of ``poses``, with the points lost (by the volume and by
+    the photometric reference) counted relative to the first pose: what tells which of several results fits
+    best."""
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    w2 = np.ones(len(points_cam)) if weights is None else np.asarray(weights, np.float64) ** 2
+    first = _Terms(volume, points_cam, np.asarray(poses[0], np.float64), huber, lost_cost, w2, photometric)
+    return [first.cost] + [_Terms(volume, points_cam, np.asarray(p, np.float64), huber, lost_cost, w2, photometric,
+                                  first.reference).cost for p in poses[1:]]
 
 
 def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, iterations: int,
                 huber: float = 0.3, damping: float = 1e-3, lost_cost: float = 1.0,
-                weights: np.ndarray | None = None) -> np.ndarray:
+                weights: np.ndarray | None = None, photometric: Photometric | None = None) -> np.ndarray:
     """Refine camera-to-world ``pose`` by at most ``iterations`` damped Gauss-Newton steps.
 
     Args:
@@ -56,45 +114,39 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
         damping: Levenberg-Marquardt damping relative to the diagonal.
         lost_cost: weight of a point that leaves the observed voxels, relative to a truncated one.
         weights: [M] per-point weights of the search (1 / sigma); the least squares use their squares.
+        photometric: the grey-level term against the previous frame (None: the TSDF alone).
     """
     pose = np.array(pose, dtype=np.float64)
     points_cam = np.asarray(points_cam, dtype=np.float64)
     if iterations <= 0 or len(points_cam) == 0:
         return pose
     w2 = np.ones(len(points_cam)) if weights is None else np.asarray(weights, np.float64) ** 2
-    rotated, tsdf, grad, valid = _residuals(volume, points_cam, pose)
-    reference = float(w2[valid].sum())
-    cost = _cost(tsdf, valid, reference, huber, lost_cost, w2)
+    terms = _Terms(volume, points_cam, pose, huber, lost_cost, w2, photometric)
+    reference = terms.reference
     lam = damping
     for _ in range(iterations):
-        use = valid & (np.abs(tsdf) < 1.0)
-        if use.sum() < 6:
+        if terms.usable < 6:
             break
-        g, r = grad[use], tsdf[use]
-        J = np.concatenate([g, np.cross(rotated[use], g)], axis=1)  # d tsdf / d (delta, omega)
-        w = w2[use] * huber / np.maximum(np.abs(r), huber)  # Huber weights: 1 inside the threshold
-        H = J.T @ (w[:, None] * J)
-        b = J.T @ (w * r)
         improved = False
         for _retry in range(MAX_RETRIES):  # Levenberg-Marquardt: a rejected step retries shorter
-            A = H.copy()
+            A = terms.H.copy()
+            # relative damping, plus a trace-scaled floor: a wall alone leaves three directions without curvature
             A[np.diag_indices(6)] *= 1.0 + lam
-            step = -np.linalg.solve(A, b)
+            A[np.diag_indices(6)] += 1e-9 * max(float(np.trace(terms.H)), 1e-30)
+            step = -np.linalg.solve(A, terms.b)
             candidate = pose.copy()
             candidate[:3, :3] = so3_exp(step[3:]) @ pose[:3, :3]
             candidate[:3, 3] = pose[:3, 3] + step[:3]
-            c_rotated, c_tsdf, c_grad, c_valid = _residuals(volume, points_cam, candidate)
-            c_cost = _cost(c_tsdf, c_valid, reference, huber, lost_cost, w2)
-            if c_cost < cost:
+            moved = _Terms(volume, points_cam, candidate, huber, lost_cost, w2, photometric, reference)
+            if moved.cost < terms.cost:
                 improved = True
                 lam = max(lam * 0.3, damping)
                 break
             lam *= 10.0
         if not improved:
             break
-        converged = cost - c_cost < 1e-6 * cost
-        pose, cost = candidate, c_cost
-        rotated, tsdf, grad, valid = c_rotated, c_tsdf, c_grad, c_valid
+        converged = terms.cost - moved.cost < 1e-6 * terms.cost
+        pose, terms = candidate, moved
         if converged:
             break
     return pose

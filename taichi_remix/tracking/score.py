@@ -5,7 +5,8 @@ rows read as ``[tx, ty, tz, qx, qy, qz]``, the translation is added and the rota
 quaternion with that vector part) is left-multiplied. Its fitness is the mean |TSDF| (truncation units;
 weighted when the points carry weights) of the frame's sampled points transformed by it, over the points
 that land on observed voxels (nearest-voxel lookups, or trilinear ones, which the coarse grid's wide
-voxels need). A particle with no such point gets fitness ``inf``, so it can never win.
+voxels need); their total weight is its mass (their count when unweighted). A particle with no such point
+gets fitness ``inf``, so it can never win.
 
 The search needs only the particles that beat the current pose, and at most ``max_advanced`` of them in
 template order, so :func:`advanced_particles` scores the template in chunks, in order, until it holds
@@ -38,18 +39,18 @@ def particle_poses(pose: np.ndarray, rows: np.ndarray, search_size: np.ndarray) 
 
 @ti.func
 def _penalised(total, n, n_ref, lost_cost):
-    """Fitness ``total / n`` with the points lost relative to ``n_ref`` counted as truncated ones."""
+    """Fitness ``total / n`` with the mass lost relative to ``n_ref`` counted as truncated points."""
     lost = lost_cost * ti.max(n_ref - n, 0)
     return (total + lost) / ti.max(n + lost, 1e-12)
 
 
 @ti.func
 def _lower_bound(total, n, remaining, n_ref, lost_cost):
-    """The least penalised fitness a particle can end with after ``total`` over ``n`` valid points, with
-    ``remaining`` points to go: every remaining point valid at |TSDF| 0, or some of them lost.
+    """The least penalised fitness a particle can end with after ``total`` over a valid mass ``n``, with
+    the mass ``remaining`` to go: every remaining point valid at |TSDF| 0, or some of them lost.
 
-    The penalised fitness is monotone in the final count on either side of ``n_ref``, so its least value
-    lies at an end of the reachable counts or at ``n_ref``; a particle that cannot keep half the points of
+    The penalised fitness is monotone in the final mass on either side of ``n_ref``, so its least value
+    lies at an end of the reachable masses or at ``n_ref``; a particle that cannot keep half the mass of
     the current pose is not counted at all.
     """
     bound = ti.min(_penalised(total, n, n_ref, lost_cost), _penalised(total, n + remaining, n_ref, lost_cost))
@@ -62,10 +63,9 @@ def _lower_bound(total, n, remaining, n_ref, lost_cost):
 
 @ti.kernel
 def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types.ndarray(),
-                  rows: ti.types.ndarray(), size: ti.types.ndarray(), weights: ti.types.ndarray(),
-                  first: ti.i32, fitness: ti.types.ndarray(), counts: ti.types.ndarray(),
+                  rows: ti.types.ndarray(), size: ti.types.ndarray(), first: ti.i32, fitness: ti.types.ndarray(), counts: ti.types.ndarray(), mass: ti.types.ndarray(),
                   interpolate: ti.template(), weighted: ti.template(), bounded: ti.template(), limit: ti.f32,
-                  n_ref: ti.i32, lost_cost: ti.f32):
+                  n_ref: ti.f32, total_mass: ti.f32, lost_cost: ti.f32):
     R0 = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     t0 = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
     m = points.shape[0]
@@ -81,7 +81,8 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
         R = dR @ R0
         t = t0 + dt
         total = 0.0
-        wsum = 0.0
+        wsum = 0.0  # the valid mass
+        seen = 0.0  # the mass of the points scored so far, valid or not
         n = 0
         dropped = 0
         start = 0
@@ -94,48 +95,55 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
                     ok, value = trilinear_tsdf(vol, p)
                 else:
                     ok, value = nearest_tsdf(vol, p)
+                if ti.static(weighted):
+                    seen += points[i, 3]
                 if ok:
                     if ti.static(weighted):
-                        total += weights[i] * ti.abs(value)
-                        wsum += weights[i]
+                        total += points[i, 3] * ti.abs(value)
+                        wsum += points[i, 3]
                     else:
                         total += ti.abs(value)
                     n += 1
+            if ti.static(not weighted):
+                wsum = ti.cast(n, ti.f32)
+                seen = ti.cast(end, ti.f32)
             if ti.static(bounded):
-                dropped = _lower_bound(total, n, m - end, n_ref, lost_cost) > limit
+                dropped = _lower_bound(total, wsum, total_mass - seen, n_ref, lost_cost) > limit
             start = end
-        if ti.static(not weighted):
-            wsum = ti.cast(n, ti.f32)
         counts[j] = n
+        mass[j] = wsum
         fitness[j] = total / wsum if n > 0 and not dropped else ti.math.inf
 
 
 def _launch(vol: SparseVolume, points: np.ndarray, pose: np.ndarray, rows: np.ndarray, size: np.ndarray,
-            weights: np.ndarray | None, first: int, n: int, interpolate: bool, limit: float = np.inf,
-            n_ref: int = 0, lost_cost: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+            weighted: bool, first: int, n: int, interpolate: bool, limit: float = np.inf,
+            n_ref: float = 0.0, lost_cost: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     fitness = np.empty(n, np.float32)
     counts = np.empty(n, np.int32)
+    mass = np.empty(n, np.float32)
     if n:
-        weighted = weights is not None
-        _score_kernel(vol, points, pose, rows, size, weights if weighted else _NO_WEIGHTS, first, fitness, counts,
-                      interpolate, weighted, bool(np.isfinite(limit)), limit, n_ref, lost_cost)
-    return fitness, counts
-
-
-_NO_WEIGHTS = np.ones(1, np.float32)
+        total_mass = float(points[:, 3].sum())
+        _score_kernel(vol, points, pose, rows, size, first, fitness, counts, mass, interpolate, weighted,
+                      bool(np.isfinite(limit)), limit, n_ref, total_mass, lost_cost)
+    return fitness, counts, mass
 
 
 def _inputs(points_cam, pose, rows, search_size, weights):
-    points = np.ascontiguousarray(points_cam, dtype=np.float32).reshape(-1, 3)
-    weights = None if weights is None else np.ascontiguousarray(weights, dtype=np.float32)
+    """float32 kernel inputs; the points as [M, 4] rows (x, y, z, weight): the weight is read with its point
+    (a separate weight array cost about 30 % of a launch)."""
+    xyz = np.asarray(points_cam, dtype=np.float32).reshape(-1, 3)
+    points = np.empty((len(xyz), 4), np.float32)
+    points[:, :3] = xyz
+    points[:, 3] = 1.0 if weights is None else weights
     return (points, np.ascontiguousarray(pose, dtype=np.float32), np.ascontiguousarray(rows, dtype=np.float32),
-            np.ascontiguousarray(search_size, dtype=np.float32), weights)
+            np.ascontiguousarray(search_size, dtype=np.float32), weights is not None)
 
 
 def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
                     search_size: np.ndarray, interpolate: bool = False,
-                    weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Fitness [N] and counted points [N] of every particle of ``rows`` around camera-to-world ``pose``.
+                    weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fitness [N], counted points [N] and their mass [N] (total weight) of every particle of ``rows``
+    around camera-to-world ``pose``.
 
     Args:
         vol: the volume tracked against (the moving volume).
@@ -150,18 +158,19 @@ def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray,
     return _launch(vol, points, pose32, rows32, size, w, 0, len(rows32), interpolate)
 
 
-def penalise_lost_points(fitness: np.ndarray, counts: np.ndarray, n_ref: int, lost_cost: float = 1.0) -> np.ndarray:
-    """Fitness with every point a particle sees fewer than the current pose (``n_ref`` points) counted as
-    ``lost_cost`` points of |TSDF| = 1.
+def penalise_lost_points(fitness: np.ndarray, mass: np.ndarray, n_ref: float, lost_cost: float = 1.0) -> np.ndarray:
+    """Fitness with the mass a particle sees less than the current pose (``n_ref``; the point count when
+    unweighted) counted as ``lost_cost`` times that mass of points at |TSDF| = 1.
 
     The mean over observed points alone rewards poses that push points off the observed surface (behind
     it, into unobserved voxels): a frame shifted by the truncation along the view then fits well. A full
     penalty (1) rewards poses that keep the frame on the mapped part of the scene, i.e. that move less
     than the camera did, since the part of the view that is new is unobserved at the true pose.
     """
-    lost = lost_cost * np.maximum(n_ref - counts, 0)
+    mass = np.asarray(mass, np.float64)
+    lost = lost_cost * np.maximum(n_ref - mass, 0)
     with np.errstate(invalid="ignore"):
-        return np.where(counts > 0, (fitness * counts + lost) / np.maximum(counts + lost, 1), np.inf).astype(np.float32)
+        return np.where(mass > 0, (fitness * mass + lost) / np.maximum(mass + lost, 1e-12), np.inf).astype(np.float32)
 
 
 def advanced_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
@@ -170,23 +179,22 @@ def advanced_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarr
                        ) -> tuple[float, np.ndarray, np.ndarray]:
     """The current pose's fitness and the advanced set of a template: the first ``max_advanced``
     particles in template order whose lost-point penalised fitness beats the current pose (row 0) while
-    they see at least half its points, as (fitness of row 0, their row indices, their fitness).
+    they see at least half its mass, as (fitness of row 0, their row indices, their fitness).
 
     The arguments are those of :func:`score_particles`, with ``lost_cost`` the weight of a lost point.
-    Without ``weights`` a particle is dropped once its lower bound exceeds the current fitness (with
-    weights the bound does not hold and every point is scored).
+    A particle is dropped once its lower bound exceeds the current fitness.
     """
     points, pose32, rows32, size, w = _inputs(points_cam, pose, rows, search_size, weights)
-    f0, c0 = _launch(vol, points, pose32, rows32, size, w, 0, 1, interpolate)
-    ref, n_ref = float(f0[0]), int(c0[0])  # a current pose that sees nothing: any particle that does wins
-    limit = ref * (1 + 1e-5) + 1e-6 if weights is None else np.inf  # rounding must not drop a tie-breaker
+    f0, _, m0 = _launch(vol, points, pose32, rows32, size, w, 0, 1, interpolate)
+    ref, n_ref = float(f0[0]), float(m0[0])  # a current pose that sees nothing: any particle that does wins
+    limit = ref * (1 + 1e-5) + 1e-6  # rounding must not drop a tie-breaker
     chosen, fits = [], []
     found = 0
     for first in range(1, len(rows32), CHUNK):
         n = min(CHUNK, len(rows32) - first)
-        fit, counts = _launch(vol, points, pose32, rows32, size, w, first, n, interpolate, limit, n_ref, lost_cost)
-        fit = penalise_lost_points(fit, counts, n_ref, lost_cost)
-        better = np.flatnonzero((fit < ref) & (2 * counts >= n_ref))
+        fit, _, mass = _launch(vol, points, pose32, rows32, size, w, first, n, interpolate, limit, n_ref, lost_cost)
+        fit = penalise_lost_points(fit, mass, n_ref, lost_cost)
+        better = np.flatnonzero((fit < ref) & (2 * mass >= n_ref))
         chosen.append(first + better)
         fits.append(fit[better])
         found += len(better)

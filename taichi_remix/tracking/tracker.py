@@ -33,9 +33,10 @@ from ..config import TrackingConfig
 from ..io.frame import Frame
 from ..profiling import section
 from ..volume.sparse import SparseVolume
+from .photometric import PhotometricReference, grey
 from .points import FramePoints, PointFilter, point_weights
 from .pst import templates
-from .refine import refine_pose
+from .refine import Photometric, refine_pose, refinement_costs
 from .score import advanced_particles, particle_poses, penalise_lost_points, score_particles
 
 
@@ -57,17 +58,49 @@ class TrackResult:
     """Iterations the randomized searches ran (fine and coarse stages together)."""
 
 
+class Check:
+    """A frame's fixed check points and their noise weights: what a pose is judged by (convergence, the
+    kept result, flags) and refined on, with the same weights as the search's fitness."""
+
+    def __init__(self, points: np.ndarray, point_filter: PointFilter, photometric: Photometric | None = None):
+        self.points = points
+        self.weights = point_weights(points[:, 2], point_filter)
+        self.photometric = photometric
+
+    def costs(self, volume: SparseVolume, poses: list[np.ndarray], lost_cost: float) -> list[float]:
+        """The refinement's cost (trilinear TSDF, and grey levels when given) at each of ``poses``."""
+        with section("refine"):
+            return refinement_costs(volume, self.points, poses, lost_cost=lost_cost, weights=self.weights,
+                                    photometric=self.photometric)
+
+    def fitness(self, volume: SparseVolume, pose: np.ndarray, interpolate: bool = False) -> tuple[float, int, float]:
+        """Fitness, counted points and their mass at ``pose``."""
+        with section("score coarse grid" if interpolate else "score"):
+            fit, counts, mass = score_particles(volume, self.points, pose, np.zeros((1, 6), np.float32), np.zeros(6),
+                                                interpolate, self.weights)
+        return float(fit[0]), int(counts[0]), float(mass[0])
+
+
 class Tracker:
     """Tracks frames against a volume (the moving volume) with the configured template schedule."""
 
     def __init__(self, cfg: TrackingConfig, template_cache=None,
-                 depth_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+                 depth_sigma: tuple[float, float, float] = (0.0, 0.0, 0.0), map_sigma: float = 0.003):
+        """``depth_sigma``: the sensor's noise model (zero: unweighted points); ``map_sigma``: the error of
+        the volume's own lookups (metres), added in quadrature to the sensor's."""
         self.cfg = cfg
         self.templates = templates(tuple(cfg.pst_sizes), cfg.templates_per_size, template_cache)
         self.point_filter = PointFilter(cfg.max_depth, cfg.min_normal_cos, depth_sigma=tuple(depth_sigma),
-                                        edge_jump=cfg.edge_jump)
+                                        sigma_floor=map_sigma, edge_jump=cfg.edge_jump)
         self.recent_fitness: deque[float] = deque(maxlen=cfg.noise_floor_frames)
         """Final fitness of the last well-tracked frames (the running noise floor)."""
+        self.reference: PhotometricReference | None = None
+        """The last frame passed to :meth:`remember` (the photometric term's reference)."""
+
+    def remember(self, frame: Frame, pose: np.ndarray) -> None:
+        """Keep ``frame`` at ``pose`` (a well-tracked or placed frame) as the next frame's photometric reference."""
+        if self.cfg.photometric_weight > 0:
+            self.reference = PhotometricReference(frame.rgb, frame.depth, frame.intrinsics, pose)
 
     def noise_floor(self) -> float | None:
         """Median fitness of the recent well-tracked frames (None before the first): what noise alone costs."""
@@ -93,20 +126,26 @@ class Tracker:
         (the coarse grid) is given and the start or that result fits worse than the coarse-stage
         threshold, the search also runs ``coarse_iterations`` against the coarse grid from the start,
         whose wide truncation still sees offsets the fine band cannot, then the fine search again; the
-        better of the two results is kept. A result that fits worse than the start gives way to the
-        start. The frame is flagged when it keeps too few valid points or its fitness
-        exceeds the flag threshold (:meth:`threshold`).
+        better of the two results is kept. A result that costs more than the start gives way to the
+        start. Both comparisons use the refinement's cost (the TSDF term, plus the grey-level term when
+        ``photometric_weight`` > 0 and a previous frame was remembered), since that is what the result
+        minimised. The frame is flagged when it keeps too few valid points or its fitness exceeds the
+        flag threshold (:meth:`threshold`).
         """
         cfg = self.cfg
         start = np.array(init_pose, dtype=np.float64)
         with section("points"):
             points = FramePoints(frame.depth, frame.intrinsics, self.point_filter)
-            check = points.sample(cfg.check_stride, 0)
-        if len(check) == 0:
+            photometric = None
+            if self.reference is not None and cfg.photometric_weight > 0:
+                values = points.values(grey(frame.rgb), cfg.check_stride, 0).astype(np.float64)
+                photometric = Photometric(self.reference, values, cfg.photometric_weight)
+            check = Check(points.sample(cfg.check_stride, 0), self.point_filter, photometric)
+        if len(check.points) == 0:
             return TrackResult(start, np.inf, 0, np.full(6, cfg.init_search_size), False)
-        start_fit = _fitness(volume, check, start)
+        start_fit = check.fitness(volume, start)
         pose, size, iterations = self._fine(points, check, volume, start, start_fit)
-        fitness, count = _fitness(volume, check, pose)
+        fitness, count, _ = check.fitness(volume, pose)
         trigger = self.threshold(cfg.coarse_stage_level)
         if coarse is not None and cfg.coarse_iterations > 0 and not max(start_fit[0], fitness) <= trigger:
             # The start or the result fits badly: search the coarse grid from the start, then the fine volume
@@ -115,18 +154,20 @@ class Tracker:
                                                 cfg.coarse_iterations, cfg.coarse_scale_coefficient, interpolate=True)
             moved, moved_size, fine_its = self._fine(points, check, volume, moved)
             iterations += coarse_its + fine_its
-            moved_fit = _fitness(volume, check, moved)
-            if moved_fit[0] < fitness:
-                pose, size, (fitness, count) = moved, moved_size, moved_fit
-        if fitness > start_fit[0]:
-            pose, (fitness, count) = start, start_fit
+            before, after = check.costs(volume, [pose, moved], cfg.lost_point_cost)
+            if after < before:
+                pose, size = moved, moved_size
+                fitness, count, _ = check.fitness(volume, pose)
+        start_cost, cost = check.costs(volume, [start, pose], cfg.lost_point_cost)
+        if cost > start_cost:
+            pose, (fitness, count, _) = start, start_fit
         ok = count >= cfg.min_valid_points and fitness <= self.threshold(cfg.flag_level)
         if ok:
             self.recent_fitness.append(fitness)
         return TrackResult(pose, fitness, count, size, ok, iterations)
 
-    def _fine(self, points: FramePoints, check: np.ndarray, volume: SparseVolume, pose: np.ndarray,
-              pose_fit: tuple[float, int] | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    def _fine(self, points: FramePoints, check: Check, volume: SparseVolume, pose: np.ndarray,
+              pose_fit: tuple[float, int, float] | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         """The search against the fine volume from ``pose`` (with its fitness and count on ``check`` when
         known), then the Gauss-Newton refinement on ``check``; returns the pose, search size and search
         iterations."""
@@ -134,13 +175,13 @@ class Tracker:
         pose, size, iterations = self._search(points, check, volume, pose, cfg.init_search_size, cfg.iterations,
                                               cfg.scale_coefficient, pose_fit=pose_fit)
         with section("refine"):
-            pose = refine_pose(volume, check, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost,
-                               weights=point_weights(check[:, 2], self.point_filter))
+            pose = refine_pose(volume, check.points, pose, cfg.refine_iterations, lost_cost=cfg.lost_point_cost,
+                               weights=check.weights, photometric=check.photometric)
         return pose, size, iterations
 
-    def _search(self, frame_points: FramePoints, check: np.ndarray, volume: SparseVolume, pose: np.ndarray,
+    def _search(self, frame_points: FramePoints, check: Check, volume: SparseVolume, pose: np.ndarray,
                 init_size: float, iterations: int, scale: float,
-                interpolate: bool = False, pose_fit: tuple[float, int] | None = None
+                interpolate: bool = False, pose_fit: tuple[float, int, float] | None = None
                 ) -> tuple[np.ndarray, np.ndarray, int]:
         """At most ``iterations`` steps of the randomized search from ``pose`` (with its fitness and count on
         ``check`` when known); returns the pose that fits the ``check`` points best, its search size and the
@@ -154,7 +195,7 @@ class Tracker:
         """
         cfg = self.cfg
         size = np.full(6, init_size)
-        best_fit, n_ref = pose_fit if pose_fit is not None else _fitness(volume, check, pose, interpolate)
+        best_fit, _, n_ref = pose_fit if pose_fit is not None else check.fitness(volume, pose, interpolate)
         best, best_size, gained = pose, size, -1
         k = -1
         for k in range(iterations):
@@ -175,8 +216,8 @@ class Tracker:
                 step = np.abs(step_rows * size)
                 s_hat = step / max(float(np.linalg.norm(step)), 1e-12)
                 size = scale * float(np.mean(better_fit)) * s_hat + cfg.min_search_size
-                fit, count = _fitness(volume, check, pose, interpolate)
-                fit = float(penalise_lost_points(np.float32([fit]), np.int32([count]), n_ref, cfg.lost_point_cost)[0])
+                fit, _, mass = check.fitness(volume, pose, interpolate)
+                fit = float(penalise_lost_points(np.float32([fit]), np.float32([mass]), n_ref, cfg.lost_point_cost)[0])
                 if fit < best_fit:
                     if fit < (1.0 - cfg.stop_gain) * best_fit:
                         gained = k
@@ -184,10 +225,3 @@ class Tracker:
             if cfg.early_stop and k - gained >= cfg.stop_patience:
                 break  # the swarm stopped gaining: converged (or stuck)
         return best, best_size, k + 1
-
-
-def _fitness(volume: SparseVolume, points: np.ndarray, pose: np.ndarray, interpolate: bool = False) -> tuple[float, int]:
-    """Fitness and counted points of ``points`` (camera frame) at ``pose``."""
-    with section("score coarse grid" if interpolate else "score"):
-        fit, counts = score_particles(volume, points, pose, np.zeros((1, 6), np.float32), np.zeros(6), interpolate)
-    return float(fit[0]), int(counts[0])

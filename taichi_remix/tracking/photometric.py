@@ -1,0 +1,85 @@
+"""Photometric residuals of a frame's points against the previous well-tracked frame.
+
+A depth fit cannot see some motions: in a deep hall whose view is a grazing floor, small furniture and
+walls 5 m away (Kinect v1 noise there: 5 cm, beyond the 3 cm truncation), a lateral shift and a yaw
+about a point about a metre ahead move almost no TSDF value. Tracked against a map fused at the true
+poses, the search settled 1-1.8 cm and 0.5-1 degree along that valley, at a fitness as good as the
+true pose's. The floor's texture sees that motion directly. Each point ``p`` of the frame (camera
+frame, grey level ``g``) is carried by the candidate pose into the reference frame and compared with the
+reference's (blurred) grey level there; points the reference does not see (outside its image, or
+occluded: its depth differs by more than ``occlusion_band`` of the point's) are left out.
+
+The residuals are frame-to-frame (the moving volume keeps no colour: that would cost a colour fusion of
+every frame), so they pin the depth-blind directions relative to the previous frame while the TSDF fit
+keeps every other direction on the model.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..geometry import Intrinsics
+
+LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+BLUR = 1.0
+"""Gaussian blur (pixels) of both frames' grey levels: widens the basin of the image gradients."""
+
+
+def grey(rgb: np.ndarray, blur: float = BLUR) -> np.ndarray:
+    """[H, W] float32 grey levels in [0, 1] of a uint8 colour image, Gaussian-blurred by ``blur`` pixels."""
+    g = (np.asarray(rgb, np.float32) @ LUMA) / 255.0
+    return cv2.GaussianBlur(g, (0, 0), blur) if blur > 0 else g
+
+
+class PhotometricReference:
+    """A well-tracked frame's grey levels, their image gradient, its depth and its pose."""
+
+    def __init__(self, rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, pose: np.ndarray,
+                 occlusion_band: float = 0.05):
+        image = grey(rgb)
+        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3) / 8.0  # grey level per pixel
+        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        self.channels = np.stack([image, gx, gy], axis=-1).astype(np.float32)
+        """[H, W, 3]: grey level and its image gradient (d/du, d/dv)."""
+        self.depth = np.asarray(depth, np.float32)
+        self.intr = intr
+        self.rotation_t = np.asarray(pose, np.float64)[:3, :3].T
+        self.position = np.asarray(pose, np.float64)[:3, 3]
+        self.occlusion_band = occlusion_band
+
+    def residuals(self, rotated: np.ndarray, world: np.ndarray, values: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(residuals [M], Jacobians [M, 6] in (delta, omega), valid [M]) of points at world positions
+        ``world`` = R p + t (``rotated`` = R p) with grey levels ``values``.
+
+        The Jacobian follows the tracker's update: a world point moves by ``delta + omega x (R p)``.
+        """
+        intr = self.intr
+        q = (world - self.position) @ self.rotation_t.T  # reference camera frame
+        z = q[:, 2]
+        ahead = z > 1e-6
+        zs = np.where(ahead, z, 1.0)
+        u = intr.fx * q[:, 0] / zs + intr.cx
+        v = intr.fy * q[:, 1] / zs + intr.cy
+        h, w = self.depth.shape
+        inside = ahead & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+        ui = np.clip(np.rint(u).astype(np.int64), 0, w - 1)
+        vi = np.clip(np.rint(v).astype(np.int64), 0, h - 1)
+        d = self.depth[vi, ui]
+        valid = inside & (d > 0) & (np.abs(d - z) < self.occlusion_band * z)
+        sample = _bilinear(self.channels, np.clip(u, 0, w - 2), np.clip(v, 0, h - 2))
+        r = sample[:, 0] - values
+        du = np.stack([intr.fx / zs, np.zeros_like(zs), -intr.fx * q[:, 0] / zs**2], axis=1)
+        dv = np.stack([np.zeros_like(zs), intr.fy / zs, -intr.fy * q[:, 1] / zs**2], axis=1)
+        g = (sample[:, 1:2] * du + sample[:, 2:3] * dv) @ self.rotation_t  # d r / d world point
+        return r, np.concatenate([g, np.cross(rotated, g)], axis=1), valid
+
+
+def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """[M, C] bilinear samples of ``image`` [H, W, C] at pixels (u, v) within [0, W - 2] x [0, H - 2], in float64
+    (OpenCV's remap rounds positions to 1/32 pixel)."""
+    u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    a, b = (u - u0)[:, None], (v - v0)[:, None]
+    corner = lambda dv, du: image[v0 + dv, u0 + du].astype(np.float64)  # noqa: E731
+    return (1 - b) * ((1 - a) * corner(0, 0) + a * corner(0, 1)) + b * ((1 - a) * corner(1, 0) + a * corner(1, 1))
