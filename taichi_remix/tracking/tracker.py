@@ -18,10 +18,13 @@ search's last steps jitter with the depth noise); a frame whose start or result 
 again from its start against the coarse grid, whose 20 cm band still sees offsets beyond the fine
 volume's 3 cm, and only a better result is kept; the
 flag and coarse-stage thresholds follow the running noise floor instead of a fixed 0.5; a result
-worse than the start keeps the start; and the search stops once ``stop_patience`` iterations in a row
+worse than the start keeps the start; the search stops once ``stop_patience`` iterations in a row
 gained nothing on the frame's fixed check points, keeping the pose that fits them best (the paper runs
 all ``iterations``; lite's 11 took 530 ms per 640x480 frame on 2 cores, mostly after the swarm had
-stopped gaining).
+stopped gaining); every point is weighted by its sensor noise (``noise_weights``: the search, the check
+points and the refinement alike); and the refinement adds grey-level residuals against the previous
+frame (:mod:`.photometric`), which see the sideways shift and yaw that a deep room's TSDF fit cannot
+tell apart (the hall with Kinect noise: 30.5 cm ATE unweighted and without them, 0.20 cm with both).
 """
 
 from collections import deque
