@@ -9,6 +9,7 @@ their names or a path to a YAML file.
 from __future__ import annotations
 
 import dataclasses
+import json
 import typing
 from pathlib import Path
 from typing import Any, Literal
@@ -121,10 +122,16 @@ def resolve_config_path(name_or_path: str | Path, relative_to: Path | None = Non
 
 
 def dataset_config_for(layout: str, folder: Path) -> str | None:
-    """The packaged config that suits a sequence: ``synthetic`` for the generator's output, else the
-    layout's own (``tum``, ``replica``, ...), else None (the preset alone)."""
-    if (folder / "scene.json").is_file():
-        return "synthetic"
+    """The packaged config that suits a sequence: ``synthetic`` for the generator's output
+    (``synthetic_exact`` when its ``scene.json`` says it was rendered without noise), else the layout's
+    own (``tum``, ``replica``, ...), else None (the preset alone)."""
+    scene = folder / "scene.json"
+    if scene.is_file():
+        try:
+            noise = json.loads(scene.read_text(encoding="utf-8")).get("noise")
+        except (OSError, ValueError, AttributeError):
+            noise = None
+        return "synthetic_exact" if noise == "none" else "synthetic"
     return layout if (CONFIG_DIR / f"{layout}.yaml").is_file() else None
 
 

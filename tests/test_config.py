@@ -105,6 +105,6 @@ def test_bad_files_are_one_line_errors_naming_the_file(tmp_path):
 
 def test_packaged_configs_all_resolve():
     names = available_configs()
-    assert {"full", "lite", "replica", "tum", "scannet", "3dmatch", "building", "synthetic"} <= set(names)
+    assert {"full", "lite", "replica", "tum", "scannet", "3dmatch", "building", "synthetic", "synthetic_exact"} <= set(names)
     for name in names:
         assert format_config(load_config(config=name))

@@ -42,8 +42,10 @@ def test_run_folder_holds_meshes_config_and_timings(fused):
         assert (run / name).is_file(), name
     cfg = load_config(config=run / "config.yaml")
     assert cfg.moving_volume.voxel_size == VOXEL
-    # --arch cpu with neither --preset nor --config: the lite preset beneath the sequence's config
-    assert cfg == load_config(preset="lite", config="synthetic",
+    # --arch cpu with neither --preset nor --config: the lite preset beneath the sequence's config (exact
+    # renders: the synthetic config without a sensor noise model)
+    assert cfg.sensor.depth_sigma == (0.0, 0.0, 0.0)
+    assert cfg == load_config(preset="lite", config="synthetic_exact",
                               overrides=[f"moving_volume.voxel_size={VOXEL}", "residual.enabled=false"])
     assert len((run / "timings.csv").read_text().splitlines()) == 21
     assert "fused 20 frames" in result.stdout
