@@ -106,7 +106,7 @@ def main() -> None:
         ms = 1e3 * run["wall_s"] / run["frames"]
         rows.append(_row(f"taichi {preset}", ms, metrics, run["peak_rss_mib"], o3d_ms))
 
-    print(f"{args.frames} frames of {seq}; {args.threads} threads; eval culled every 5th frame, F1 at 5 cm")
+    print(f"{o3d['frames']} frames of {seq}; {args.threads} threads; eval culled every 5th frame, F1 at 5 cm")
     print(f"{'system':14s} {'ms/frame':>10s} {'ratio':>6s} {'ATE cm':>7s} {'acc cm':>8s} {'comp cm':>9s} "
           f"{'F1':>6s} {'RSS MiB':>9s}")
     print("\n".join(rows))

@@ -148,9 +148,12 @@ def run_open3d(args, cfg, seq) -> dict:
         import trimesh
 
         mesh = model.voxel_grid.extract_triangle_mesh().to_legacy()
-        colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).astype(np.uint8)
-        trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), vertex_colors=colors,
-                        process=False).export(args.mesh)
+        if len(mesh.triangles) == 0:  # its default weight threshold (3) keeps nothing of a 1-2 frame model
+            print(f"Open3D's model holds no surface of weight 3 yet: no {args.mesh}", file=sys.stderr)
+        else:
+            colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).astype(np.uint8)
+            trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), vertex_colors=colors,
+                            process=False).export(args.mesh)
     return {"stamps": stamps, "poses": np.array(poses), "track_ms": track, "total_ms": total,
             "failures": failures, "errors": errors, "rss_start_mib": rss_start,
             "fitness_median": float(np.median(fitness)) if fitness else None,
