@@ -7,7 +7,7 @@ points, with its analytic gradient, use every point at once: on noisy frames the
 floor that the search only wanders around.
 
 With a :class:`~.photometric.PhotometricReference`, the cost adds ``photometric_weight`` times the mean
-Huber cost of the points' grey-level residuals against the previous frame (in units of ``grey_sigma``),
+Huber cost of the points' grey-level residuals against the previous frame (in units of ``Photometric.sigma``),
 which pins the directions the TSDF cannot see.
 
 The update has the tracker's convention: translation added, rotation left-multiplied about the camera
