@@ -63,7 +63,8 @@ def _lower_bound(total, n, remaining, n_ref, lost_cost):
 
 @ti.kernel
 def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types.ndarray(),
-                  rows: ti.types.ndarray(), size: ti.types.ndarray(), first: ti.i32, fitness: ti.types.ndarray(), counts: ti.types.ndarray(), mass: ti.types.ndarray(),
+                  rows: ti.types.ndarray(), size: ti.types.ndarray(), first: ti.i32, fitness: ti.types.ndarray(),
+                  counts: ti.types.ndarray(), mass: ti.types.ndarray(),
                   interpolate: ti.template(), weighted: ti.template(), bounded: ti.template(), limit: ti.f32,
                   n_ref: ti.f32, total_mass: ti.f32, lost_cost: ti.f32):
     R0 = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
