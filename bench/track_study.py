@@ -40,6 +40,7 @@ VARIANTS = {
     "no-noise-w": ["tracking.noise_weights=false"],
     "no-photometric": ["tracking.photometric_weight=0"],
     "photometric1": ["tracking.photometric_weight=1"],
+    "exact-scores": ["tracking.drop_sigmas=0"],
 }
 SEQUENCES = ["room:0:kinect:320x240:120", "room:2:kinect:320x240:120", "apartment:0:kinect:320x240:120",
              "apartment:2:kinect:320x240:120", "hall:0:none:320x240:120", "hall:0:kinect:320x240:120",

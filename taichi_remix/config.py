@@ -37,6 +37,10 @@ class TrackingConfig:
     """Additive floor of the search size per dimension."""
     max_advanced: int = 200
     """At most this many improving particles (template order) form the advanced set."""
+    drop_sigmas: float = 3.0
+    """Stop scoring a particle once the points scored so far (in a fixed random order) show it worse than the
+    current pose by this many standard errors of their paired difference (0 = score every particle to the
+    end or to its exact bound; :mod:`~taichi_remix.tracking.score`)."""
     constant_velocity: bool = False
     """Start each frame from the constant-velocity prediction instead of the previous pose."""
     max_depth: float = 0.0

@@ -96,6 +96,39 @@ def test_advanced_set_matches_scoring_every_particle(volume, scale, max_advanced
     np.testing.assert_allclose(fit, penalised[expected], rtol=1e-5)
 
 
+@pytest.mark.parametrize("scale,weighted", [(1.0, False), (0.3, False), (3.0, False), (1.0, True), (3.0, True)])
+def test_the_paired_drop_keeps_the_step_of_the_exact_advanced_set(volume, scale, weighted):
+    from taichi_remix.tracking.score import CHUNK, advanced_particles, penalise_lost_points, score_particles
+
+    points = backproject(scene_depth(TRUE_POSE), SMALL)[::3]
+    weights = None
+    if weighted:
+        weights = (1.0 / points[:, 2] ** 2).astype(np.float32)
+        weights /= weights.mean()
+    rows = build_template(3 * CHUNK, 0)
+    size = scale * np.array([0.01, 0.01, 0.01, 0.005, 0.005, 0.005])
+    start = TRUE_POSE @ se3_exp(np.array([0.004, 0.0, -0.003, 0.0, 0.002, 0.0]))
+    fitness, _, mass = score_particles(volume, points, start, rows, size, weights=weights)
+    penalised = penalise_lost_points(fitness, mass, mass[0], 1.0)
+    expected = np.flatnonzero((penalised < penalised[0]) & (2 * mass >= mass[0]))
+    ref, idx, fit = advanced_particles(volume, points, start, rows, size, len(rows), 1.0, weights=weights,
+                                       drop_sigmas=3.0)
+    assert len(expected) > 0, "the case must have improving particles"
+    assert ref == pytest.approx(float(fitness[0]), rel=1e-6)
+    assert set(idx) <= set(expected)  # nothing worse than the current pose gets in
+    np.testing.assert_allclose(fit, penalised[idx], rtol=1e-4)  # a kept particle is scored to its last point
+
+    def step(chosen):
+        gain = penalised[0] - penalised[chosen]
+        return (gain[:, None] * rows[chosen]).sum(axis=0) / gain.sum() * size
+
+    gains = penalised[0] - penalised[expected]
+    missed = np.setdiff1d(expected, idx)
+    assert gains[np.isin(expected, missed)].sum() <= 0.05 * gains.sum()  # only near-ties are dropped
+    exact, paired = step(expected), step(idx)
+    assert np.linalg.norm(paired - exact) <= 0.05 * np.linalg.norm(exact)
+
+
 def test_when_the_current_pose_sees_nothing_any_particle_that_sees_something_advances(volume):
     from taichi_remix.tracking.score import advanced_particles
 

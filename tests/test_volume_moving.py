@@ -106,7 +106,14 @@ def test_nearest_codes_follow_the_tsdf_through_moves_and_a_checkpoint():
         np.testing.assert_allclose(tsdf.numpy()[observed], ref[observed], atol=0.5 / CODE_SCALE + 1e-6)
 
     check(moving)
-    check(pickle.loads(pickle.dumps(moving)))  # a restored volume rebuilds its codes
+    restored = pickle.loads(pickle.dumps(moving))
+    check(restored)  # a restored volume rebuilds its codes
+    for volume in (moving, restored):  # the running block count follows allocations, moves and restores
+        assert volume.allocated == volume.memory().blocks > 0
+    depth, pose = corridor_depth(corridor_pose(41, 0.05)), corridor_pose(41, 0.05)
+    for volume in (moving, restored):
+        volume.integrate(depth, np.zeros((*depth.shape, 3), np.uint8), INTR, pose)
+        assert volume.allocated == volume.memory().blocks
 
 
 def test_codes_score_like_the_float_tsdf_and_clear_on_deintegration():

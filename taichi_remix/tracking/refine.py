@@ -26,6 +26,8 @@ from .photometric import PhotometricReference
 
 
 MAX_RETRIES = 4
+CONVERGED = 1e-6
+"""Converged: a step lowers (or the quadratic model predicts it lowers) the cost by less than this fraction."""
 LOST_GREY = 3.0
 """A point the reference frame stops seeing costs as much as a grey-level residual of this many sigmas."""
 
@@ -109,7 +111,8 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
         points_cam: [M, 3] camera-frame points of the frame.
         pose: 4x4 start pose (the search's result).
         iterations: Gauss-Newton steps; a step that does not lower the cost is retried with 10x the
-            damping (at most ``MAX_RETRIES`` times) before the loop ends.
+            damping (at most ``MAX_RETRIES`` times) before the loop ends; it also ends once the model
+            predicts a gain below ``CONVERGED`` (a step then costs no evaluation).
         huber: Huber threshold in truncation units.
         damping: Levenberg-Marquardt damping relative to the diagonal.
         lost_cost: weight of a point that leaves the observed voxels, relative to a truncated one.
@@ -134,6 +137,8 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
             A[np.diag_indices(6)] *= 1.0 + lam
             A[np.diag_indices(6)] += 1e-9 * max(float(np.trace(terms.H)), 1e-30)
             step = -np.linalg.solve(A, terms.b)
+            if -(terms.b @ step + 0.5 * step @ terms.H @ step) < CONVERGED * terms.cost:
+                break  # the quadratic model has nothing left to gain: converged, no candidate to evaluate
             candidate = pose.copy()
             candidate[:3, :3] = so3_exp(step[3:]) @ pose[:3, :3]
             candidate[:3, 3] = pose[:3, 3] + step[:3]
@@ -145,7 +150,7 @@ def refine_pose(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
             lam *= 10.0
         if not improved:
             break
-        converged = terms.cost - moved.cost < 1e-6 * terms.cost
+        converged = terms.cost - moved.cost < CONVERGED * terms.cost
         pose, terms = candidate, moved
         if converged:
             break

@@ -11,8 +11,20 @@ gets fitness ``inf``, so it can never win.
 The search needs only the particles that beat the current pose, and at most ``max_advanced`` of them in
 template order, so :func:`advanced_particles` scores the template in chunks, in order, until it holds
 that many, and drops a particle as soon as a lower bound on its (lost-point penalised) fitness exceeds
-the current pose's. Both are exact: the advanced set is the one a full scoring gives. On 640x480 frames
-they cut the lookups of a frame's search several times (bench/track.py).
+the current pose's. Both are exact: the advanced set is the one a full scoring gives.
+
+Most particles of a converging search are clearly worse than the current pose long before their last
+point, yet the exact bound drops them only near the end. With ``drop_sigmas`` > 0 the points are scored
+in a fixed random order and a particle is also dropped once its mean paired difference to the current
+pose (per point: |TSDF| - 1 where the point is observed, else 0, minus the same for the pose: exact for
+the penalised fitness while the particle keeps at most the pose's mass) exceeds ``drop_sigmas`` standard
+errors of that mean (finite-population corrected), looking after 64, 128, 256, ... points; a particle
+scored to its last point is judged by its exact fitness. Paired
+differences of nearby poses vary little, so the test decides after a few percent of the points: on the
+640x480 room a template's particles were dropped after 4-14 % of them (the exact bound: most of them),
+and the dropped particles that would have improved were ties, whose gain-weighted share of the step is
+nil (the step changed by under 0.3 mm of 6 mm when 200 particles improved; bench/track.py,
+tests/test_tracking_score.py).
 """
 
 import numpy as np
@@ -25,7 +37,15 @@ from ..volume.sparse import SparseVolume
 CHUNK = 1024
 """Particles per launch of :func:`advanced_particles` (the stop test runs between launches)."""
 BOUND_EVERY = 32
-"""Points between two tests of a particle's lower bound."""
+"""Points between two tests of a particle's lower bound (and of the paired test)."""
+PAIRED_MIN_POINTS = 64
+"""The paired test first looks after this many points (a standard error needs a sample)..."""
+PAIRED_GROWTH = 2.0
+"""... and then each time the points scored grew by this factor."""
+PAIRED_TOLERANCE = 1e-4
+"""A mean paired difference up to this (truncation units) is a tie and never drops a particle."""
+_PLAIN, _RECORD, _PAIRED = 0, 1, 2
+"""Kernel modes: score; score and record each point's penalised value; score with the paired test."""
 
 
 def particle_poses(pose: np.ndarray, rows: np.ndarray, search_size: np.ndarray) -> np.ndarray:
@@ -64,9 +84,9 @@ def _lower_bound(total, n, remaining, n_ref, lost_cost):
 @ti.kernel
 def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types.ndarray(),
                   rows: ti.types.ndarray(), size: ti.types.ndarray(), first: ti.i32, fitness: ti.types.ndarray(),
-                  counts: ti.types.ndarray(), mass: ti.types.ndarray(),
-                  interpolate: ti.template(), weighted: ti.template(), bounded: ti.template(), limit: ti.f32,
-                  n_ref: ti.f32, total_mass: ti.f32, lost_cost: ti.f32):
+                  counts: ti.types.ndarray(), mass: ti.types.ndarray(), ref_values: ti.types.ndarray(),
+                  interpolate: ti.template(), weighted: ti.template(), bounded: ti.template(), mode: ti.template(),
+                  limit: ti.f32, n_ref: ti.f32, total_mass: ti.f32, lost_cost: ti.f32, drop_sigmas: ti.f32):
     R0 = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     t0 = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
     m = points.shape[0]
@@ -84,9 +104,13 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
         total = 0.0
         wsum = 0.0  # the valid mass
         seen = 0.0  # the mass of the points scored so far, valid or not
+        seen2 = 0.0  # ... and the sum of their squared weights (the paired test's effective sample size)
+        diff = 0.0  # the weighted sum of the paired differences to the current pose, and of their squares
+        diff2 = 0.0
         n = 0
         dropped = 0
         start = 0
+        next_test = PAIRED_MIN_POINTS
         while start < m and not dropped:  # runs of BOUND_EVERY points, the bound tested between runs
             end = ti.min(start + BOUND_EVERY, m)
             for i in range(start, end):
@@ -96,20 +120,41 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
                     ok, value = trilinear_tsdf(vol, p)
                 else:
                     ok, value = nearest_tsdf(vol, p)
+                w = points[i, 3] if ti.static(weighted) else 1.0
                 if ti.static(weighted):
-                    seen += points[i, 3]
+                    seen += w
                 if ok:
                     if ti.static(weighted):
-                        total += points[i, 3] * ti.abs(value)
-                        wsum += points[i, 3]
+                        total += w * ti.abs(value)
+                        wsum += w
                     else:
                         total += ti.abs(value)
                     n += 1
+                # A point's paired value is |TSDF| - 1 where it lands on observed voxels, else 0: a sum whose
+                # difference to the current pose's is the (lost-point penalised) fitness difference times
+                # the current pose's mass, for a particle that keeps at most that mass.
+                e = ti.abs(value) - 1.0 if ok else 0.0
+                if ti.static(mode == _RECORD):
+                    ref_values[i] = e
+                if ti.static(mode == _PAIRED):
+                    seen2 += w * w
+                    d = e - ref_values[i]
+                    diff += w * d
+                    diff2 += w * d * d
             if ti.static(not weighted):
                 wsum = ti.cast(n, ti.f32)
                 seen = ti.cast(end, ti.f32)
             if ti.static(bounded):
                 dropped = _lower_bound(total, wsum, total_mass - seen, n_ref, lost_cost) > limit
+            if ti.static(mode == _PAIRED):
+                if next_test <= end < m and not dropped:  # few looks (each can drop a tie by chance); the
+                    # last one is left to the exact fitness
+                    next_test = ti.cast(next_test * PAIRED_GROWTH, ti.i32)
+                    mean = diff / seen
+                    var = ti.max(diff2 / seen - mean * mean, 0.0)
+                    left = ti.max(1.0 - seen / total_mass, 0.0)  # finite population: 0 once all are scored
+                    se = ti.sqrt(var * seen2 / (seen * seen) * left)
+                    dropped = mean > drop_sigmas * se + PAIRED_TOLERANCE
             start = end
         counts[j] = n
         mass[j] = wsum
@@ -118,14 +163,16 @@ def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types
 
 def _launch(vol: SparseVolume, points: np.ndarray, pose: np.ndarray, rows: np.ndarray, size: np.ndarray,
             weighted: bool, first: int, n: int, interpolate: bool, limit: float = np.inf,
-            n_ref: float = 0.0, lost_cost: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            n_ref: float = 0.0, lost_cost: float = 1.0, ref_values: np.ndarray | None = None, mode: int = _PLAIN,
+            drop_sigmas: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     fitness = np.empty(n, np.float32)
     counts = np.empty(n, np.int32)
     mass = np.empty(n, np.float32)
     if n:
         total_mass = float(points[:, 3].sum())
-        _score_kernel(vol, points, pose, rows, size, first, fitness, counts, mass, interpolate, weighted,
-                      bool(np.isfinite(limit)), limit, n_ref, total_mass, lost_cost)
+        values = ref_values if ref_values is not None else np.empty(1, np.float32)
+        _score_kernel(vol, points, pose, rows, size, first, fitness, counts, mass, values, interpolate, weighted,
+                      bool(np.isfinite(limit)), mode, limit, n_ref, total_mass, lost_cost, drop_sigmas)
     return fitness, counts, mass
 
 
@@ -176,24 +223,31 @@ def penalise_lost_points(fitness: np.ndarray, mass: np.ndarray, n_ref: float, lo
 
 def advanced_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
                        search_size: np.ndarray, max_advanced: int, lost_cost: float = 1.0,
-                       interpolate: bool = False, weights: np.ndarray | None = None
+                       interpolate: bool = False, weights: np.ndarray | None = None, drop_sigmas: float = 0.0
                        ) -> tuple[float, np.ndarray, np.ndarray]:
     """The current pose's fitness and the advanced set of a template: the first ``max_advanced``
     particles in template order whose lost-point penalised fitness beats the current pose (row 0) while
     they see at least half its mass, as (fitness of row 0, their row indices, their fitness).
 
     The arguments are those of :func:`score_particles`, with ``lost_cost`` the weight of a lost point.
-    A particle is dropped once its lower bound exceeds the current fitness.
+    A particle is dropped once its lower bound exceeds the current fitness, and with ``drop_sigmas`` > 0
+    once the paired test finds it worse than the current pose by that many standard errors.
     """
     points, pose32, rows32, size, w = _inputs(points_cam, pose, rows, search_size, weights)
-    f0, _, m0 = _launch(vol, points, pose32, rows32, size, w, 0, 1, interpolate)
+    mode, ref_values = _PLAIN, None
+    if drop_sigmas > 0:  # a fixed random order: every prefix of the points is a fair sample of the frame
+        points = points[np.random.default_rng(len(points)).permutation(len(points))]
+        mode, ref_values = _PAIRED, np.empty(len(points), np.float32)
+    f0, _, m0 = _launch(vol, points, pose32, rows32, size, w, 0, 1, interpolate, ref_values=ref_values,
+                        mode=_RECORD if mode == _PAIRED else _PLAIN)
     ref, n_ref = float(f0[0]), float(m0[0])  # a current pose that sees nothing: any particle that does wins
     limit = ref * (1 + 1e-5) + 1e-6  # rounding must not drop a tie-breaker
     chosen, fits = [], []
     found = 0
     for first in range(1, len(rows32), CHUNK):
         n = min(CHUNK, len(rows32) - first)
-        fit, _, mass = _launch(vol, points, pose32, rows32, size, w, first, n, interpolate, limit, n_ref, lost_cost)
+        fit, _, mass = _launch(vol, points, pose32, rows32, size, w, first, n, interpolate, limit, n_ref, lost_cost,
+                               ref_values, mode, drop_sigmas)
         fit = penalise_lost_points(fit, mass, n_ref, lost_cost)
         better = np.flatnonzero((fit < ref) & (2 * mass >= n_ref))
         chosen.append(first + better)

@@ -24,7 +24,10 @@ all ``iterations``; lite's 11 took 530 ms per 640x480 frame on 2 cores, mostly a
 stopped gaining); every point is weighted by its sensor noise (``noise_weights``: the search, the check
 points and the refinement alike); and the refinement adds grey-level residuals against the previous
 frame (:mod:`.photometric`), which see the sideways shift and yaw that a deep room's TSDF fit cannot
-tell apart (the hall with Kinect noise: 30.5 cm ATE unweighted and without them, 0.20 cm with both).
+tell apart (the hall with Kinect noise: 30.5 cm ATE unweighted and without them, 0.20 cm with both);
+and a particle stops being scored once a paired test on its first points finds it clearly worse than the
+current pose (``drop_sigmas``, :mod:`.score`: the scoring of a 640x480 frame took about 3x less time, at
+the same ATE on the study's sequences).
 """
 
 from collections import deque
@@ -209,7 +212,7 @@ class Tracker:
             with section("score coarse grid" if interpolate else "score"):
                 ref, better, better_fit = advanced_particles(
                     volume, points, pose, rows, size, cfg.max_advanced, cfg.lost_point_cost, interpolate,
-                    point_weights(points[:, 2], self.point_filter))
+                    point_weights(points[:, 2], self.point_filter), cfg.drop_sigmas)
             if len(better) == 0:
                 size = np.maximum(size * 0.5, cfg.min_search_size)
             else:

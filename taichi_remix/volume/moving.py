@@ -65,6 +65,9 @@ class MovingVolume(SparseVolume):
         if n > self._leaving.shape[0]:
             raise RuntimeError(f"{n} blocks leave the window at once, more than {self._leaving.shape[0]}")
         self._free_leaving(n)
+        self._allocated -= n
+        if self.code_pool is not None:
+            self.code_pool.release(self._leaving, n)
         self.set_window_lo(new_lo)
         self.moves += 1
         return True

@@ -13,10 +13,18 @@ import numpy as np
 import taichi as ti
 
 from ..errors import UserError
+from .code_pool import TABLE_MAX_RING, CodePool
 from .layout import BLOCK, BLOCK_VOXELS, allocate_fields, encode_tsdf, ring_size_for
 
 # Blocks one frame may touch; a 640x480 frame at 1 cm touches well under 20 000.
 MAX_TOUCHED_BLOCKS = 1 << 18
+
+# Pixel stride of the pass that lists a frame's blocks (Open3D's DepthTouch uses 4). The pass took half of
+# a 2 cm frame's integration at stride 1; each voxel of a listed block still projects into the whole
+# image, so a coarser pass only misses blocks whose band falls between the sampled rays. 30 frames of the
+# 640x480 room: at stride 2 the voxels within the truncation band were 99.88 % (1 cm) and 99.996 % (2 cm)
+# of those at stride 1 (at stride 4: 99.3 %), integration 1.7x (1 cm) and 2.3x (2 cm) faster.
+TOUCH_STRIDE = 2
 
 # Voxels up to this many truncation distances behind the measured depth are updated (clamped to -1).
 # With the usual cut at one truncation, noise drops the voxels just behind the surface whose noisy
@@ -117,9 +125,16 @@ class SparseVolume:
         self._extent = extent
         window = [math.ceil(e / self.block_size) + 1 for e in extent]
         self.ring_blocks = ring_size_for(max(window))
-        self.fields = allocate_fields(self.ring_blocks, with_color, nearest_codes)
         self.with_color = with_color
         self.nearest_codes = nearest_codes
+        self._voxel_bytes = 8 + (16 if with_color else 0) + (1 if nearest_codes else 0)
+        self.capacity = int(USABLE_FRACTION * TREE_BYTES / (BLOCK_VOXELS * self._voxel_bytes))
+        """Blocks this volume may allocate (Taichi crashes beyond TREE_BYTES in one sparse tree)."""
+        pooled = nearest_codes and self.ring_blocks <= TABLE_MAX_RING
+        self.fields = allocate_fields(self.ring_blocks, with_color, nearest_codes and not pooled)
+        self.pooled_codes = pooled
+        self.code_pool = CodePool(self.ring_blocks, self.capacity) if pooled else None
+        """The nearest codes of a small ring (a moving window), found through a block table."""
         self.window_blocks = tuple(min(w, self.ring_blocks) for w in window)
         self._window_lo = ti.Vector.field(3, ti.i32, shape=())
         self._window_size = ti.Vector.field(3, ti.i32, shape=())
@@ -127,12 +142,11 @@ class SparseVolume:
         self.set_window_lo(tuple(-(w // 2) for w in self.window_blocks))
         self._touched = ti.Vector.field(3, ti.i32, shape=MAX_TOUCHED_BLOCKS)
         self._n_touched = ti.field(ti.i32, shape=())
+        self._n_new = ti.field(ti.i32, shape=())
         self._frame_id = 0
         self._last_touched = 0
-        self._voxel_bytes = 8 + (16 if with_color else 0) + (1 if nearest_codes else 0)
-        self.capacity = int(USABLE_FRACTION * TREE_BYTES / (BLOCK_VOXELS * self._voxel_bytes))
-        """Blocks this volume may allocate (Taichi crashes beyond TREE_BYTES in one sparse tree)."""
         self._allocated = 0
+        """Blocks allocated, counted as frames allocate them (listing a tree of blocks took 10-20 ms a frame)."""
 
     # ----- window -----------------------------------------------------------------------------------
     @property
@@ -171,8 +185,18 @@ class SparseVolume:
         """The 8-bit code of world voxel ``voxel`` (0 where unobserved or outside the window)."""
         code = ti.cast(0, ti.u8)
         if self.in_window(self.block_of(voxel)):
-            code = self.fields.code[self.slot(voxel)]  # an unallocated block reads as 0
+            if ti.static(self.pooled_codes):
+                code = self.code_pool.read(self.slot(voxel))
+            else:
+                code = self.fields.code[self.slot(voxel)]  # an unallocated block reads as 0
         return code
+
+    @ti.func
+    def _set_code(self, s, code):
+        if ti.static(self.pooled_codes):
+            self.code_pool.write(s, code)
+        else:
+            self.fields.code[s] = code
 
     # ----- integration ------------------------------------------------------------------------------
     def integrate(self, depth, rgb, intrinsics, pose: np.ndarray, sign: int = 1) -> int:
@@ -196,6 +220,7 @@ class SparseVolume:
         pose32 = np.ascontiguousarray(pose, dtype=np.float32)
         self._frame_id += 1
         self._n_touched[None] = 0
+        self._n_new[None] = 0
         self._last_touched = 0
         k = (float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy))
         self._touch_blocks(depth, pose32, *k, self._frame_id, 1 if sign > 0 else 0)
@@ -203,11 +228,13 @@ class SparseVolume:
         if n > MAX_TOUCHED_BLOCKS:
             raise VolumeFull(f"a frame touched {n} blocks, more than the {MAX_TOUCHED_BLOCKS} supported")
         if sign > 0:
-            self._allocated = int(self._count_blocks())
+            self._allocated += int(self._n_new[None])
             if self._allocated > self.capacity:
                 raise VolumeFull(f"the {self.voxel_size * 100:g} cm volume holds {self._allocated} blocks, more "
                                  f"than the {self.capacity} it may (Taichi crashes past 2 GiB in one sparse "
                                  "tree); use larger voxels or a smaller sensor.max_depth")
+        if self.code_pool is not None:
+            self.code_pool.assign(self._touched, n)
         if self.with_color:
             self._update_voxels(depth, rgb, pose32, *k, n, float(sign))
         else:
@@ -228,7 +255,9 @@ class SparseVolume:
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         step = ti.min(self.block_size * 0.5, self.trunc)
         n_steps = ti.cast(ti.ceil((1.0 + BEHIND_BAND) * self.trunc / step), ti.i32)
-        for v, u in ti.ndrange(depth.shape[0], depth.shape[1]):
+        for vs, us in ti.ndrange((depth.shape[0] + TOUCH_STRIDE - 1) // TOUCH_STRIDE,
+                                 (depth.shape[1] + TOUCH_STRIDE - 1) // TOUCH_STRIDE):
+            v, u = vs * TOUCH_STRIDE, us * TOUCH_STRIDE
             d = depth[v, u]
             if d > 0:
                 ray = ti.Vector([(u - cx) / fx, (v - cy) / fy, 1.0])
@@ -250,6 +279,8 @@ class SparseVolume:
                             old = frame_id
                             if self.fields.stamp[bslot] != frame_id:
                                 old = ti.atomic_max(self.fields.stamp[bslot], frame_id)
+                            if old == 0:  # never stamped: this frame allocated the block
+                                ti.atomic_add(self._n_new[None], 1)
                             if old != frame_id:
                                 k = ti.atomic_add(self._n_touched[None], 1)
                                 if k < MAX_TOUCHED_BLOCKS:
@@ -312,7 +343,7 @@ class SparseVolume:
     def _fuse(self, s, obs, sign):
         tsdf, weight = self._average(self.fields.tsdf, self.fields.weight, s, obs, sign, 1.0)
         if ti.static(self.nearest_codes):
-            self.fields.code[s] = encode_tsdf(tsdf, weight)
+            self._set_code(s, encode_tsdf(tsdf, weight))
 
     @ti.func
     def _fuse_color(self, s, c, sign):
@@ -325,6 +356,11 @@ class SparseVolume:
         for _ in ti.grouped(self.fields.block_snode):
             n += 1
         return n
+
+    @property
+    def allocated(self) -> int:
+        """Blocks allocated (kept as frames allocate and windows free them; :meth:`memory` counts them)."""
+        return self._allocated
 
     def memory(self) -> MemoryUse:
         """Allocated blocks and the bytes of voxel data they hold."""
@@ -359,14 +395,16 @@ class SparseVolume:
 
     @ti.kernel
     def _write_blocks(self, coords: ti.types.ndarray(), tsdf: ti.types.ndarray(), weight: ti.types.ndarray(),
-                      color: ti.types.ndarray(), color_weight: ti.types.ndarray()):
+                      color: ti.types.ndarray(), color_weight: ti.types.ndarray(), frame_id: ti.i32):
         for k, i, j, l in ti.ndrange(coords.shape[0], BLOCK, BLOCK, BLOCK):
             voxel = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]]) * BLOCK + ti.Vector([i, j, l])
             s = self.slot(voxel)  # writing allocates the block
+            if i == 0 and j == 0 and l == 0:
+                self.fields.stamp[s // BLOCK] = frame_id  # stamped: a restored block is not counted as new
             self.fields.tsdf[s] = tsdf[k, i, j, l]
             self.fields.weight[s] = weight[k, i, j, l]
             if ti.static(self.nearest_codes):
-                self.fields.code[s] = encode_tsdf(tsdf[k, i, j, l], weight[k, i, j, l])
+                self._set_code(s, encode_tsdf(tsdf[k, i, j, l], weight[k, i, j, l]))
             if ti.static(self.with_color):
                 for a in ti.static(range(3)):
                     self.fields.color[s][a] = color[k, i, j, l, a]
@@ -410,13 +448,25 @@ class SparseVolume:
         self.set_window_lo(state["window_lo"])
         self._frame_id = state["frame_id"]
         b = state["blocks"]
+        if len(b.coords) and self.code_pool is not None:
+            self._set_touched(b.coords)
+            self.code_pool.assign(self._touched, len(b.coords))
         if len(b.coords):
             dummy = np.zeros((1, BLOCK, BLOCK, BLOCK), np.float32)
             color = b.color if b.color is not None else np.zeros((1, BLOCK, BLOCK, BLOCK, 3), np.float32)
             self._write_blocks(b.coords, b.tsdf, b.weight, color, b.color_weight if b.color_weight is not None
-                               else dummy)
+                               else dummy, max(self._frame_id, 1))
+        self._allocated = len(b.coords)
+
+    @ti.kernel
+    def _set_touched(self, coords: ti.types.ndarray()):
+        for k in range(coords.shape[0]):
+            self._touched[k] = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]])
 
     def clear(self) -> None:
         """Free every block."""
         for node in reversed(self.fields.pointer_snodes):
             node.deactivate_all()
+        self._allocated = 0
+        if self.code_pool is not None:
+            self.code_pool.clear()
