@@ -4,9 +4,10 @@ The tracker's nearest-voxel lookups read one 8-bit code per point (:mod:`.layout
 block pointer, each lookup walks the pointer tree; a ring of at most :data:`TABLE_MAX_RING` blocks per
 axis instead keeps a dense table of one i32 per ring block (8 MiB at 128^3), the block's slot in a pool
 of 512-byte code blocks (slot 0 stays all zero, so a block without one reads as unobserved with no test).
-A lookup is two loads: scoring a template on 640x480 frames took 1.3-1.6x less time than through the
-tree (bench/track.py). The pool grows in chunks of :data:`CHUNK_BLOCKS` under one 1-D pointer level;
-slots freed by blocks that leave the window are zeroed and reused.
+A lookup is two loads: scoring one 640x480 frame's templates took 1.3-1.6x less time than through the
+tree on a loaded machine and about 8 % less on a quiet one (the same kernel on both layouts, one
+process). The pool grows in chunks of :data:`CHUNK_BLOCKS` under one 1-D pointer level; slots freed by
+blocks that leave the window are zeroed and reused.
 """
 
 import taichi as ti

@@ -12,11 +12,12 @@ so a run's three volumes use one (moving volume) or two (coarse grid, fine volum
 level right under the dense top is fully allocated, so its cells are kept under 128^3 (16 MB).
 The deepest pointer cell (one per block) also holds ``stamp``, the last frame that touched the block,
 used to list each frame's blocks without duplicates, and, in a volume that is tracked against (the
-moving volume), a second dense 8^3 child of one byte per voxel: the TSDF coded in 8 bits
+coarse grid), a second dense 8^3 child of one byte per voxel: the TSDF coded in 8 bits
 (:data:`CODE_SCALE`), 0 where unobserved. The tracker's nearest-voxel lookups read that byte alone, a
 512-byte block instead of the 4 KiB of f32 TSDF and weight, two tree walks and fewer cache misses:
 scoring a template on 640x480 frames took 1.5-1.9x less time (bench/track.py; the coarse grid's
-trilinear scoring 1.3-1.7x).
+trilinear scoring 1.3-1.7x). A small ring (the moving volume's window) keeps its codes outside the tree,
+in a pool found through a dense block table (:mod:`.code_pool`).
 """
 
 from __future__ import annotations
