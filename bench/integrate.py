@@ -6,6 +6,7 @@ their ratios (Taichi / Open3D: below 1 is faster).
 
     python bench/integrate.py                      # 640x480 synthetic room, 1 cm, 30 frames
     python bench/integrate.py --voxel 0.02 --seq path/to/sequence
+    python bench/integrate.py --kernels             # also Taichi's kernel profiler table of our run
 """
 
 import argparse
@@ -39,6 +40,11 @@ def run_taichi(frames, voxel: float, threads: int) -> dict:
     vol.integrate(warm.depth, warm.rgb, warm.intrinsics, warm.gt_pose)  # compile (or load cached kernels)
     raycast(vol, warm.intrinsics, warm.gt_pose)
     vol.clear()
+    profiling = os.environ.get("TAICHI_REMIX_KERNEL_PROFILER") == "1"
+    if profiling:
+        import taichi as ti
+
+        ti.profiler.clear_kernel_profiler_info()  # the measured frames only
     integ, cast = [], []
     for f in frames:
         t0 = time.perf_counter()
@@ -48,6 +54,8 @@ def run_taichi(frames, voxel: float, threads: int) -> dict:
         t0 = time.perf_counter()
         raycast(vol, f.intrinsics, f.gt_pose, near=0.1, far=6.0)
         cast.append(time.perf_counter() - t0)
+    if profiling:
+        ti.profiler.print_kernel_profiler_info()  # on stdout, before the JSON line: the parent prints it
     return {"integrate_ms": 1e3 * float(np.median(integ)), "raycast_ms": 1e3 * float(np.median(cast)),
             "blocks": vol.memory().blocks, "volume_mib": vol.memory().bytes / 2**20}
 
@@ -101,6 +109,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--voxel", type=float, default=0.01)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--kernels", action="store_true", help="also print Taichi's kernel profiler table of our run")
     parser.add_argument("--only", choices=["taichi", "open3d"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.only:
@@ -112,14 +121,18 @@ def main() -> None:
 
             args.seq = str(generate(Path(tmp) / "room", frames=args.frames, width=640, height=480))
         env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
-        results = {}
+        results, kernel_table = {}, ""
         for name in ("taichi", "open3d"):
             cmd = [sys.executable, __file__, "--only", name, "--seq", args.seq, "--frames", str(args.frames),
                    "--voxel", str(args.voxel), "--threads", str(args.threads)]
-            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            child_env = {**env, "TAICHI_REMIX_KERNEL_PROFILER": "1"} if name == "taichi" and args.kernels else env
+            out = subprocess.run(cmd, capture_output=True, text=True, env=child_env)
             if out.returncode:
                 sys.exit(f"{name} run failed:\n{out.stderr[-2000:]}")
-            results[name] = json.loads(out.stdout.strip().splitlines()[-1])
+            lines = out.stdout.strip().splitlines()
+            results[name] = json.loads(lines[-1])
+            if name == "taichi" and args.kernels:
+                kernel_table = "\n".join(line for line in lines[:-1] if not line.startswith("[Taichi]"))
     t, o = results["taichi"], results["open3d"]
     print(f"{t['frames']} frames of {t['size']} from {args.seq}, voxel {args.voxel * 100:g} cm, "
           f"{args.threads} threads (times are medians per frame)")
@@ -127,6 +140,9 @@ def main() -> None:
     for key, label in [("integrate_ms", "integrate ms/frame"), ("raycast_ms", "ray cast ms/frame"),
                        ("blocks", "blocks"), ("volume_mib", "voxel data MiB"), ("peak_rss_mib", "peak RSS MiB")]:
         print(f"{label:>20} {t[key]:>14.1f} {o[key]:>10.1f} {t[key] / o[key]:>8.2f}")
+    if kernel_table:
+        print("Taichi kernels of the taichi-remix run (the profiler syncs after each launch):")
+        print(kernel_table)
 
 
 if __name__ == "__main__":

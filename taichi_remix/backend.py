@@ -77,6 +77,9 @@ def init_backend(arch: str | None = None, threads: int | None = None, debug: boo
         threads: CPU threads. Default: ``$TAICHI_REMIX_THREADS`` or every core.
         debug: Taichi debug mode (out-of-bounds checks); tests use it.
 
+    ``TAICHI_REMIX_KERNEL_PROFILER=1`` turns on Taichi's kernel profiler (``ti.profiler``; the benches'
+    ``--kernels``), ``TAICHI_REMIX_OFFLINE_CACHE=0`` its kernel cache off.
+
     Returns:
         The backend in use. A later call returns it again when the arguments it gives (arch, threads,
         debug=True) agree with it.
@@ -103,8 +106,9 @@ def init_backend(arch: str | None = None, threads: int | None = None, debug: boo
     cache_dir = kernel_cache_dir()
     cache_dir.mkdir(parents=True, exist_ok=True)
     ti.init(arch=ti.cpu if requested == "cpu" else ti.cuda, cpu_max_num_threads=n_threads, debug=debug,
-            offline_cache=os.environ.get("TAICHI_REMIX_OFFLINE_CACHE", "1") != "0", offline_cache_file_path=str(cache_dir), log_level=ti.ERROR,
-            default_fp=ti.f32, default_ip=ti.i32)
+            offline_cache=os.environ.get("TAICHI_REMIX_OFFLINE_CACHE", "1") != "0",
+            offline_cache_file_path=str(cache_dir), log_level=ti.ERROR, default_fp=ti.f32, default_ip=ti.i32,
+            kernel_profiler=os.environ.get("TAICHI_REMIX_KERNEL_PROFILER") == "1")
     actual = "cuda" if impl.current_cfg().arch == ti.cuda else "cpu"
     if requested != actual:
         notice(f"arch={requested}: no CUDA device available, running on the CPU ({n_threads} threads)")
