@@ -19,12 +19,11 @@ in a fixed random order and a particle is also dropped once its mean paired diff
 pose (per point: |TSDF| - 1 where the point is observed, else 0, minus the same for the pose: exact for
 the penalised fitness while the particle keeps at most the pose's mass) exceeds ``drop_sigmas`` standard
 errors of that mean (finite-population corrected), looking after 64, 128, 256, ... points; a particle
-scored to its last point is judged by its exact fitness. Paired
-differences of nearby poses vary little, so the test decides after a few percent of the points: on the
-640x480 room a template's particles were dropped after 4-14 % of them (the exact bound: most of them),
-and the dropped particles that would have improved were ties, whose gain-weighted share of the step is
-nil (the step changed by under 0.3 mm of 6 mm when 200 particles improved; bench/track.py,
-tests/test_tracking_score.py).
+scored to its last point is judged by its exact fitness. Paired differences of nearby poses vary little,
+so the test decides after a few percent of the points: on the 640x480 room a template's particles were
+dropped after 4-14 % of them (the exact bound: most of them), and the particles it drops that would have
+improved are near-ties, with a small share of the gain-weighted step (tests/test_tracking_score.py
+bounds it at 5 %).
 """
 
 import numpy as np
