@@ -314,9 +314,9 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
     else:
         warn("the mixed field never started (no keyframe was mapped): mesh.ply is the coarse grid's mesh")
         fine = extract_mesh(fusion.coarse.volume)
-    write_ply(folder / "mesh.ply", fine.vertices, fine.faces, fine.colors)
+    write_ply(folder / "mesh.ply", fine.vertices, fine.faces, fine.colors, fine.normals)
     coarse = extract_mesh(fusion.coarse.volume)
-    write_ply(folder / "mesh_coarse.ply", coarse.vertices, coarse.faces, coarse.colors)
+    write_ply(folder / "mesh_coarse.ply", coarse.vertices, coarse.faces, coarse.colors, coarse.normals)
     info = run_info(run.cfg, recon, recon.wall_s, run.backend)
     tracking = run.poses == "tracked"
     click.echo(f"{'tracked and fused' if tracking else 'fused'} {info['frames']} frames at "

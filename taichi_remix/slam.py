@@ -239,7 +239,7 @@ class Reconstruction:
         return float(np.clip((self.frontend_s + self.backend.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 2
+CHECKPOINT_VERSION = 3
 
 WAIT_REPORT_S = 0.5
 """Seconds between reports of what the backend does while the frontend waits for it."""

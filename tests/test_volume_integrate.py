@@ -172,7 +172,7 @@ def test_coarse_grid_refuse_equals_fusing_at_the_corrected_pose():
     np.testing.assert_array_equal(a.weight[idx], b.weight)
     observed = b.weight > 0
     np.testing.assert_allclose(a.tsdf[idx][observed], b.tsdf[observed], atol=1e-5)
-    assert moved.stored_bytes() == 2 * (24 * 32 * 4 + 24 * 32 * 3)
+    assert moved.stored_bytes() == 2 * (24 * 32 * 4 + 24 * 32 * 3 + 24 * 32 * 2 * 2)  # depth, colour, depth range
 
 
 def test_bad_frame_shapes_are_rejected():

@@ -79,6 +79,39 @@ def test_mesh_of_a_sphere_lies_on_it(sphere_volume):
     assert np.all(np.diff(np.sort(mesh.faces, axis=1), axis=1) > 0)
 
 
+def test_mesh_normals_are_unit_and_point_towards_the_cameras(sphere_volume):
+    from taichi_remix.volume.mesh import extract_mesh
+
+    mesh = extract_mesh(sphere_volume)
+    assert mesh.normals is not None and mesh.normals.shape == mesh.vertices.shape
+    np.testing.assert_allclose(np.linalg.norm(mesh.normals, axis=1), 1.0, atol=1e-5)
+    outward = (mesh.vertices - CENTER) / np.linalg.norm(mesh.vertices - CENTER, axis=1, keepdims=True)
+    cos = np.sum(mesh.normals * outward, axis=1)  # the cameras saw the sphere from outside
+    assert cos.min() > 0.0 and np.percentile(cos, 5) > 0.9 and np.median(cos) > 0.99  # rims: one-sided gradients
+
+
+def test_mesh_has_no_seam_or_black_vertex_at_an_occluding_edge():
+    """A sphere in front of a wall, seen from an arc of cameras: around the sphere's silhouette some
+    frames fuse free space (+1) where others fuse the band behind the sphere (-1); the averages there
+    cross zero, but no frame measured a surface, so the mesh must hold only the sphere and the wall,
+    every vertex coloured (the colour images have no black)."""
+    from taichi_remix.volume.mesh import extract_mesh
+    from taichi_remix.volume.sparse import SparseVolume
+
+    wall = CENTER[2] + 0.35
+    vol = SparseVolume(0.01, 0.03, extent=(20.0, 20.0, 20.0), with_color=True)
+    for k, pose in enumerate(orbit_poses()):
+        sphere = sphere_depth(CAMERA, pose, CENTER, RADIUS)
+        depth = np.where(sphere > 0, sphere, plane_depth(CAMERA, pose, [0, 0, 1], wall))
+        rgb = np.maximum(colour_image(CAMERA, k), 40)
+        vol.integrate(depth, rgb, CAMERA, pose)
+    mesh = extract_mesh(vol)
+    off_sphere = np.abs(np.linalg.norm(mesh.vertices - CENTER, axis=1) - RADIUS)
+    off_wall = np.abs(mesh.vertices[:, 2] - wall)
+    assert len(mesh.faces) > 1000 and np.all(np.minimum(off_sphere, off_wall) < 0.01)
+    assert mesh.colors.min(axis=1).min() > 0.1
+
+
 def test_mesh_is_continuous_across_chunk_borders():
     from taichi_remix.volume.mesh import CHUNK_BLOCKS, extract_mesh
     from taichi_remix.volume.sparse import SparseVolume

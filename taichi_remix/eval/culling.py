@@ -13,7 +13,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from ..geometry import Intrinsics, invert
+from ..geometry import Intrinsics, measured_depth
 
 TOLERANCE = 0.03  # metres a point may lie behind the measured depth and still count as seen
 
@@ -30,20 +30,10 @@ def seen_mask(points: np.ndarray, views: Iterable[tuple[np.ndarray, np.ndarray]]
     """
     points = np.asarray(points, dtype=np.float64)
     seen = np.zeros(len(points), dtype=bool)
-    w, h = intrinsics.width, intrinsics.height
     for depth, pose in views:
         todo = np.flatnonzero(~seen)
         if len(todo) == 0:
             break
-        w2c = invert(pose)
-        cam = points[todo] @ w2c[:3, :3].T + w2c[:3, 3]
-        z = cam[:, 2]
-        front = z > 1e-6
-        z_safe = np.where(front, z, 1.0)
-        u = np.round(intrinsics.fx * cam[:, 0] / z_safe + intrinsics.cx).astype(np.int64)
-        v = np.round(intrinsics.fy * cam[:, 1] / z_safe + intrinsics.cy).astype(np.int64)
-        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        measured = np.zeros(len(todo))
-        measured[inside] = depth[v[inside], u[inside]]
-        seen[todo[inside & (measured > 0) & (z <= measured + tolerance)]] = True
+        z, measured, _ = measured_depth(points[todo], depth, pose, intrinsics)
+        seen[todo[(measured > 0) & (z <= measured + tolerance)]] = True
     return seen

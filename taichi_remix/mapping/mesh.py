@@ -1,12 +1,18 @@
 """Meshes and images from the mixed field.
 
-:func:`mixed_mesh` evaluates the field on a regular grid (default 2 cm) only near the coarse surface: the
+:func:`mixed_mesh` evaluates the field on a regular grid (default 2 cm) near the coarse surface: the
 coarse voxels with weight > 0 and ``|tsdf| < band`` (coarse truncation units) and the trilinear support
 around them (one coarse voxel each way), in bricks of 8^3 cells grouped into chunks of 8^3 bricks, so no
-tensor is larger than one chunk (65^3 points). Marching cubes (scikit-image) runs per chunk; a triangle is
-kept only when the 8 corners of its cube were evaluated; vertices on shared chunk borders are welded.
-Vertex colours come from the field's colour branch. The same code meshes the coarse-only field
-(``MixedField`` without network) at the same resolution, the fair baseline of the tests and the ablation.
+tensor is larger than one chunk (65^3 points). The network runs at every grid point of that region,
+observed by the coarse grid or not: limiting it to where the coarse base is inside its band
+(``|base| < 1``) put a seam of false surface wherever the network's values met the clamped base, and
+kept the residual from filling the coarse grid's unobserved border cells (on the quick-start room:
+accuracy 1.82 -> 0.65 cm, completion ratio at 5 cm 87.6 -> 99.3 %). Marching cubes (scikit-image) runs
+per chunk; vertices on shared chunk borders are welded; faces whose vertices the keyframes do not
+support (:mod:`.support`: stray sheets in free space, shells behind walls) are dropped. Vertex colours
+come from the field's colour branch, normals from its gradient (towards free space). The coarse-only
+field (``MixedField`` without network) is meshed by the same code at the same resolution, where the
+coarse grid observed all 8 corners of a cube: the fair baseline of the tests and the ablation.
 
 :func:`render_view` renders depth and colour images by volume rendering along pixel rays (two passes:
 uniform samples find the first surface crossing, then ``surface_samples`` around it are composited).
@@ -20,8 +26,9 @@ from skimage.measure import marching_cubes
 from ..geometry import Intrinsics, pixel_rays
 from ..nn.render import composite, render_weights, sample_depths
 from ..volume.layout import BLOCK
-from ..volume.mesh import Mesh, weld
+from ..volume.mesh import Mesh, assemble, cube_observed
 from .field import MixedField, torch_threads
+from .support import View, supported
 
 BRICK = 8
 """Grid cells per brick edge."""
@@ -42,14 +49,13 @@ def _eval(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray
 
 
 def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray]:
-    """TSDF at grid points and the points that count.
+    """TSDF at grid points and the points that count (a cube counts when its 8 corners do).
 
-    With a coarse base, points the coarse grid has not observed do not count (as in
-    `taichi_remix.volume.mesh`: no surface at the seam between observed and unobserved space), and the
-    network runs only where the coarse base is inside its band (``|base| < 1``); elsewhere the TSDF is
-    the base (+-1: a residual of a whole truncation there is taken not to happen).
+    A field with a network counts everywhere it is evaluated (see the module note). The coarse-only
+    field counts where the coarse grid observed the point (as in `taichi_remix.volume.mesh`: no surface
+    at the seam between observed and unobserved space).
     """
-    if field.network_only or field.coarse is None:
+    if field.network is not None:
         tsdf, _ = _eval(field, points, batch)
         return tsdf, np.ones(len(points), bool)
     base, valid = [], []
@@ -59,11 +65,16 @@ def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.nd
             base.append(b.numpy())
             valid.append(v.numpy())
     tsdf = np.concatenate(base) if base else np.zeros(0, np.float32)
-    valid = np.concatenate(valid) if valid else np.zeros(0, bool)
-    need = valid & (np.abs(tsdf) < 1.0)
-    if field.network is not None and need.any():
-        tsdf[need], _ = _eval(field, points[need], batch)
-    return tsdf, valid
+    return tsdf, np.concatenate(valid) if valid else np.zeros(0, bool)
+
+
+def keyframe_views(field: MixedField) -> list[View]:
+    """The views of :func:`.support.supported`: every keyframe the field's coarse grid holds (reduced,
+    at the latest corrected pose), its centre depth and depth range stacked per pixel."""
+    if field.coarse is None:
+        return []
+    return [(np.concatenate([f.depth[..., None], f.depth_range.astype(np.float32)], -1), f.intrinsics, f.pose)
+            for f in field.coarse.frames.values()]
 
 
 def active_bricks(field: MixedField, spacing: float, band: float) -> np.ndarray:
@@ -89,7 +100,7 @@ def active_bricks(field: MixedField, spacing: float, band: float) -> np.ndarray:
 
 
 def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.5, batch: int = 65536,
-               with_color: bool = True, threads: int | None = None) -> Mesh:
+               with_color: bool = True, threads: int | None = None, support: bool = True) -> Mesh:
     """Marching-cubes mesh of the field's zero level set near the coarse surface (see the module note).
 
     Args:
@@ -97,15 +108,27 @@ def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.5, batc
         band: coarse voxels with ``|tsdf| < band`` (coarse truncation units) seed the evaluated region.
         batch: points per network call.
         threads: torch threads while meshing (None: unchanged).
+        support: keep only the faces the keyframes support (:func:`.support.supported`, with the
+            field's truncation as the margin: the band where the TSDF loss reached the network); False
+            keeps every face (for studies).
     """
     with torch_threads(threads):
-        return _mixed_mesh(field, spacing, band, batch, with_color)
+        mesh = _mixed_mesh(field, spacing, band, batch)
+        if support and len(mesh.faces):
+            views = keyframe_views(field)
+            if views:
+                ok = supported(mesh.vertices, views, field.trunc)
+                mesh = mesh.subset(ok[mesh.faces].all(1))
+        if with_color and len(mesh.vertices):
+            _, rgb = _eval(field, mesh.vertices, batch)
+            mesh = Mesh(mesh.vertices, mesh.faces, np.clip(rgb, 0.0, 1.0).astype(np.float32), mesh.normals)
+        return mesh
 
 
-def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int, with_color: bool) -> Mesh:
+def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int) -> Mesh:
     bricks = active_bricks(field, spacing, band)
     size = CHUNK_BRICKS * BRICK + 1
-    all_v, all_f, n_v = [], [], 0
+    all_v, all_f, all_n, n_v = [], [], [], 0
     if len(bricks):
         chunk_of = np.floor_divide(bricks, CHUNK_BRICKS)
         for chunk in np.unique(chunk_of, axis=0):
@@ -123,26 +146,17 @@ def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int, with
             mask[mask] = counts
             if tsdf_pts.min() > 0 or tsdf_pts.max() < 0:
                 continue
-            verts, faces, _, _ = marching_cubes(tsdf, level=0.0, allow_degenerate=False)
+            verts, faces, normals, _ = marching_cubes(tsdf, level=0.0, allow_degenerate=False)
             cube = np.clip(np.floor(verts[faces].mean(1)).astype(int), 0, size - 2)
-            m = mask
-            full = (m[:-1, :-1, :-1] & m[1:, :-1, :-1] & m[:-1, 1:, :-1] & m[:-1, :-1, 1:]
-                    & m[1:, 1:, :-1] & m[1:, :-1, 1:] & m[:-1, 1:, 1:] & m[1:, 1:, 1:])
-            faces = faces[full[cube[:, 0], cube[:, 1], cube[:, 2]]]
+            faces = faces[cube_observed(mask)[cube[:, 0], cube[:, 1], cube[:, 2]]]
             if not len(faces):
                 continue
             used, faces = np.unique(faces, return_inverse=True)
             all_v.append((verts[used] + origin) * spacing)
+            all_n.append(-normals[used])
             all_f.append(faces.reshape(-1, 3) + n_v)
             n_v += len(used)
-    vertices = np.concatenate(all_v) if all_v else np.zeros((0, 3))
-    faces = np.concatenate(all_f).astype(np.int64) if all_f else np.zeros((0, 3), np.int64)
-    vertices, faces = weld(vertices, faces, spacing)
-    colors = None
-    if with_color and len(vertices):
-        _, rgb = _eval(field, vertices, batch)
-        colors = np.clip(rgb, 0.0, 1.0).astype(np.float32)
-    return Mesh(vertices, faces, colors)
+    return assemble(all_v, all_f, all_n, None, spacing)
 
 
 def render_view(field: MixedField, pose: np.ndarray, intrinsics: Intrinsics, *, near: float = 0.1,

@@ -29,12 +29,29 @@ def subsample(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, k: int) -> t
     return d, c, sub
 
 
+def depth_range(depth: np.ndarray, k: int, shape: tuple[int, int]) -> np.ndarray:
+    """[h, w, 2] float16 least and greatest valid depth of each ``k`` x ``k`` cell of ``depth`` (the cells
+    of :func:`subsample`, ``shape`` = its (h, w)); 0 where a cell has no valid depth."""
+    h, w = shape
+    d = np.zeros((h * k, w * k), np.float32)
+    rows, cols = min(h * k, depth.shape[0]), min(w * k, depth.shape[1])
+    d[:rows, :cols] = depth[:rows, :cols]
+    cells = d.reshape(h, k, w, k).transpose(0, 2, 1, 3).reshape(h, w, k * k)
+    valid = np.isfinite(cells) & (cells > 0)
+    lo = np.where(valid, cells, np.inf).min(-1)
+    hi = np.where(valid, cells, 0.0).max(-1)
+    return np.stack([np.where(np.isfinite(lo), lo, 0.0), hi], -1).astype(np.float16)
+
+
 @dataclass
 class _StoredFrame:
     depth: np.ndarray
     rgb: np.ndarray
     intrinsics: Intrinsics
     pose: np.ndarray
+    depth_range: np.ndarray
+    """[h, w, 2] least and greatest full-resolution depth behind each stored pixel (:func:`depth_range`):
+    what the mesh's support test reads, so that a structure thinner than the reduction still counts."""
 
 
 class CoarseGrid:
@@ -54,7 +71,8 @@ class CoarseGrid:
         if key in self.frames:
             raise ValueError(f"frame {key} is already fused")
         d, c, sub = subsample(depth, rgb, intr, self.downsample)
-        stored = _StoredFrame(d, c, sub, np.array(pose, dtype=np.float64))
+        stored = _StoredFrame(d, c, sub, np.array(pose, dtype=np.float64),
+                              depth_range(depth, self.downsample, d.shape))
         self.volume.integrate(stored.depth, stored.rgb, stored.intrinsics, stored.pose)
         self.frames[key] = stored
 
@@ -67,4 +85,4 @@ class CoarseGrid:
 
     def stored_bytes(self) -> int:
         """Bytes held by the reduced frame copies."""
-        return sum(f.depth.nbytes + f.rgb.nbytes for f in self.frames.values())
+        return sum(f.depth.nbytes + f.rgb.nbytes + f.depth_range.nbytes for f in self.frames.values())

@@ -83,7 +83,7 @@ class BlockData:
     color: np.ndarray | None
     """[B, 8, 8, 8, 3] float32 in [0, 1], or None for a geometry-only volume."""
     color_weight: np.ndarray | None = None
-    """[B, 8, 8, 8] float32 weights of the colour average (raw exports of a colour volume only)."""
+    """[B, 8, 8, 8] float32 weights of the colour average (0: no colour observed), or None."""
 
 
 @dataclass(frozen=True)
@@ -429,7 +429,7 @@ class SparseVolume:
         if n:
             self._copy_blocks(coords, tsdf, weight, color, color_weight, int(raw))
         return BlockData(coords, tsdf, weight, color if self.with_color else None,
-                         color_weight if self.with_color and raw else None)
+                         color_weight if self.with_color else None)
 
     # ----- checkpoints ------------------------------------------------------------------------------
     def _init_args(self) -> tuple:

@@ -1,0 +1,76 @@
+"""The keyframe support test that trims the mixed mesh, and the depth ranges it reads."""
+
+import numpy as np
+
+from scenes import plane_depth
+from taichi_remix.geometry import Intrinsics, make_pose
+from taichi_remix.mapping.support import supported, view_counts
+from taichi_remix.volume.coarse import depth_range, subsample
+
+INTR = Intrinsics(80.0, 80.0, 39.5, 29.5, 80, 60)
+WALL = 2.0
+
+
+def wall_view(hole: bool = False):
+    """A camera at the origin looking down +z at the wall z = 2 (depth blanked in the middle third)."""
+    pose = np.eye(4)
+    depth = plane_depth(INTR, pose, [0, 0, 1], WALL)
+    if hole:
+        depth[20:40, 27:53] = 0
+    return np.stack([depth, depth, depth], -1), INTR, pose
+
+
+def test_points_on_the_wall_are_supported_those_in_free_space_or_behind_it_are_not():
+    x, y = np.meshgrid(np.linspace(-0.4, 0.4, 9), np.linspace(-0.3, 0.3, 7))
+    on = np.stack([x.ravel(), y.ravel(), np.full(x.size, WALL)], 1)
+    views = [wall_view()]
+    assert supported(on - [0, 0, 0.04], views, 0.05).all()  # inside the margin in front
+    assert supported(on + [0, 0, 0.02], views, 0.05).all()  # inside half the margin behind
+    assert not supported(on + [0, 0, 0.04], views, 0.05).any()  # a shell behind the visible surface
+    assert not supported(on - [0, 0, 0.2], views, 0.05).any()  # the rays passed through
+    assert not supported(on + [0, 0, 0.2], views, 0.05).any()  # never seen: behind the wall
+    assert not supported(np.array([[5.0, 0.0, 2.0]]), views, 0.05).any()  # outside every view
+
+
+def test_a_hole_in_the_depth_is_supported_unless_another_view_sees_through_it():
+    centre = np.array([[0.0, 0.0, WALL]])
+    assert supported(centre, [wall_view(hole=True)], 0.05).all()
+    in_front = centre - [0, 0, 0.5]
+    assert not supported(in_front, [wall_view(hole=True), wall_view()], 0.05).any()
+
+
+def test_a_majority_of_views_decides_a_point_some_see_in_front_of_their_depth():
+    point = np.array([[0.0, 0.0, WALL]])
+    near = wall_view()
+    nearer_depth, intr, pose = wall_view()
+    far = (nearer_depth + 1.0, intr, pose)  # as if the wall were 1 m farther: the point is in free space
+    assert supported(point, [near, near, far], 0.05).all()
+    assert not supported(point, [near, far, far], 0.05).any()
+    counts = view_counts(point, [near, far, far], 0.05)
+    assert counts["near"][0] == 1 and counts["free"][0] == 2
+
+
+def test_a_structure_thinner_than_the_reduction_is_supported_through_the_depth_range():
+    depth, intr, pose = wall_view()
+    pole = depth.copy()
+    pole[..., 0] = WALL + 1.0  # the centre pixels missed the pole in front of a farther wall
+    pole[..., 1] = WALL  # some full-resolution pixels hit it
+    pole[..., 2] = WALL + 1.0
+    point = np.array([[0.0, 0.0, WALL]])
+    assert supported(point, [(pole, intr, pose)] * 3, 0.05).all()
+    in_between = point + [0, 0, 0.5]  # between the pole and the wall: neither surface
+    assert not supported(in_between, [(pole, intr, pose)], 0.05).any()
+
+
+def test_depth_range_keeps_a_structure_thinner_than_the_reduction():
+    depth = np.full((8, 12), 3.0, np.float32)
+    depth[:, 5] = 1.0  # a pole one pixel wide, between the centre pixels the reduction keeps
+    depth[0:4, 8:12] = 0.0  # a cell without depth
+    reduced, _, _ = subsample(depth, np.zeros((8, 12, 3), np.uint8), INTR, 4)
+    assert np.all(reduced[reduced > 0] == 3.0) and reduced[0, 2] == 0.0  # the pole is gone from the reduction
+    r = depth_range(depth, 4, reduced.shape).astype(np.float32)
+    assert r.shape == (2, 3, 2)
+    np.testing.assert_allclose(r[:, 1], [[1.0, 3.0], [1.0, 3.0]])
+    np.testing.assert_allclose(r[:, 0], [[3.0, 3.0], [3.0, 3.0]])
+    np.testing.assert_allclose(r[0, 2], [0.0, 0.0])
+    np.testing.assert_allclose(r[1, 2], [3.0, 3.0])
