@@ -5,6 +5,7 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
+from mesh_files import check_mesh_file
 from taichi_remix.cli.main import cli
 from taichi_remix.config_files import load_config
 from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
@@ -51,6 +52,8 @@ def test_run_folder_holds_meshes_config_and_timings(fused):
     assert "fused 20 frames" in result.stdout
     mesh = trimesh.load(run / "mesh.ply", process=False)
     assert len(mesh.faces) > 10_000 and mesh.visual.vertex_colors[:, :3].std() > 10
+    for name in ("mesh.ply", "mesh_coarse.ply"):
+        check_mesh_file(run / name)
 
 
 def test_fine_mesh_is_within_a_fraction_of_a_voxel_of_the_truth(fused):

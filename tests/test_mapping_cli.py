@@ -4,6 +4,7 @@ import pytest
 import torch
 import trimesh
 from click.testing import CliRunner
+from mesh_files import check_mesh_file
 from small_runs import SMALL_MAPPING, SMALL_SEARCH
 from taichi_remix.cli.main import cli
 
@@ -32,6 +33,8 @@ def test_residual_run_writes_the_mixed_mesh_and_a_checkpoint(tmp_path, taichi_ba
     assert kinds == ["map"] * 8 + ["ba"] * 5 + ["final"] * 3
     mesh = trimesh.load(run / "mesh.ply", process=False)
     assert len(mesh.faces) > 1000
+    for name in ("mesh.ply", "mesh_coarse.ply"):
+        check_mesh_file(run / name)
     state = torch.load(run / "checkpoint" / "residual.pt", weights_only=False)
     assert state["mapper"]["steps"] == 11 and {"network", "optimizer"} <= set(state["mapper"])
     assert state["ba"]["steps"] == 5 and state["ba"]["mode"] == "rba"
