@@ -159,6 +159,10 @@ class ResidualConfig:
     """Hidden width of the colour decoder."""
     hash_kernel: Literal["taichi", "torch"] = "taichi"
     """The hash-grid lookup: Taichi kernels (2-3x faster on the CPU) or the PyTorch reference."""
+    partial_coarse: bool = True
+    """Where some of a point's 8 coarse voxels are unobserved, read the coarse base from the observed
+    ones (the trilinear weights renormalised) instead of as free space: the residual then starts from a
+    surface across the coarse grid's border cells and holes smaller than about two voxels."""
 
 
 @dataclass

@@ -87,7 +87,7 @@ def test_network_only_and_untrained_mixed_field(tmp_path):
     cfg, coarse, sequence = coarse_scene(tmp_path, frames=5)
     pts = surface_points(sequence, 200)
     mixed = MixedField.from_config(cfg, coarse, sequence[0].gt_pose[:3, 3])
-    base = MixedField(coarse, None, cfg.residual.trunc)
+    base = MixedField(coarse, None, cfg.residual.trunc, partial=cfg.residual.partial_coarse)  # the same base
     t_mixed, c_mixed = mixed(pts)
     t_base, c_base = base(pts)
     torch.testing.assert_close(t_mixed, t_base)  # residual outputs start at zero

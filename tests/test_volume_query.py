@@ -24,8 +24,11 @@ def volume():
     return vol
 
 
-def reference_trilinear(blocks, voxel, points):
-    """NumPy trilinear interpolation over exported blocks: (valid, tsdf, rgb)."""
+def reference_trilinear(blocks, voxel, points, partial=False):
+    """NumPy trilinear interpolation over exported blocks: (valid, tsdf, rgb); with ``partial``, invalid
+    points with observed corners of enough weight get the interpolant renormalised over those."""
+    from taichi_remix.volume.query import PARTIAL_MIN_WEIGHT
+
     lookup = {tuple(c): i for i, c in enumerate(blocks.coords)}
 
     def voxel_value(idx):
@@ -43,17 +46,23 @@ def reference_trilinear(blocks, voxel, points):
         g = p / voxel
         base = np.floor(g).astype(int)
         f = g - base
-        tsdf, rgb, ok = 0.0, np.zeros(3), True
+        tsdf, rgb, ok, wsum = 0.0, np.zeros(3), True, 0.0
         for c in range(8):
             off = np.array([(c >> 2) & 1, (c >> 1) & 1, c & 1])
             value = voxel_value(base + off)
             if value is None:
                 ok = False
-                break
+                continue
             w = np.prod(np.where(off, f, 1 - f))
             tsdf += w * value[0]
             rgb += w * value[1]
-        out.append((ok, tsdf if ok else 1.0, rgb if ok else np.zeros(3)))
+            wsum += w
+        if ok:
+            out.append((True, tsdf, rgb))
+        elif partial and wsum >= PARTIAL_MIN_WEIGHT:
+            out.append((False, tsdf / wsum, rgb / wsum))
+        else:
+            out.append((False, 1.0, np.zeros(3)))
     return out
 
 
@@ -91,6 +100,25 @@ def test_gradients_flow_to_points_gradcheck(volume):
     assert len(p) >= 20
     assert torch.autograd.gradcheck(lambda q: query(volume, q)[0], (p,), eps=1e-7, atol=1e-5)
     assert torch.autograd.gradcheck(lambda q: query(volume, q)[1], (p,), eps=1e-7, atol=1e-5)
+
+
+def test_partial_queries_renormalise_over_the_observed_corners(volume):
+    from taichi_remix.volume.query import query
+
+    pts = sample_points(3000, seed=2)
+    tsdf, rgb, valid = query(volume, torch.tensor(pts, dtype=torch.float64), partial=True)
+    ref = reference_trilinear(volume.export_blocks(), volume.voxel_size, pts, partial=True)
+    np.testing.assert_array_equal(valid.numpy(), [r[0] for r in ref])  # validity still means all 8
+    np.testing.assert_allclose(tsdf.numpy(), [r[1] for r in ref], atol=1e-6)
+    np.testing.assert_allclose(rgb.numpy(), np.array([r[2] for r in ref]), atol=1e-6)
+    partly = ~valid.numpy() & (np.abs(tsdf.numpy() - 1.0) > 1e-3)
+    assert partly.sum() > 20  # points read from some corners are exercised
+    frac = np.modf(pts / volume.voxel_size)[0] % 1.0
+    smooth = np.all((frac > 0.05) & (frac < 0.95), axis=1) & partly
+    p = torch.tensor(pts[smooth][:30], dtype=torch.float64, requires_grad=True)
+    assert len(p) >= 10
+    assert torch.autograd.gradcheck(lambda q: query(volume, q, partial=True)[0], (p,), eps=1e-7, atol=1e-5)
+    assert torch.autograd.gradcheck(lambda q: query(volume, q, partial=True)[1], (p,), eps=1e-7, atol=1e-5)
 
 
 def test_gradient_of_the_plane_tsdf_points_along_its_normal(volume):

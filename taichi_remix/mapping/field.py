@@ -3,10 +3,12 @@
 ``tsdf(p) = clamp(coarse(p) * c_trunc / tr, -1, 1) + residual(p)`` and ``rgb(p) = coarse_rgb(p) +
 residual_rgb(p)``, the TSDF in units of the residual's truncation ``tr`` (``residual.trunc``).
 
-Unobserved coarse points (a trilinear corner without weight): the coarse base there is TSDF 1 (free /
-unknown) and colour 0, which is what :func:`~taichi_remix.volume.query.query` returns; they are *not*
-masked from the losses, so the residual can still add surface the coarse grid missed (at 10 cm the grid
-misses thin structures; a keyframe ray always has an observed depth). Their coarse gradient is zero.
+Partly observed coarse points (some trilinear corners without weight): with ``partial`` (the default,
+``residual.partial_coarse``) the base there is the interpolant renormalised over the observed corners
+(:func:`~taichi_remix.volume.query.query` with ``partial``), where they carry enough of the weight;
+otherwise, and where no corner is observed, TSDF 1 (free / unknown) and colour 0, with zero gradient.
+They are *not* masked from the losses, so the residual can still add surface the coarse grid missed
+(at 10 cm the grid misses thin structures; a keyframe ray always has an observed depth).
 
 Scene bound: the hash grid is unbounded (world coordinates hashed directly), only OneBlob and the
 coarsest hash level need a box. While streaming we do not know the scene's extent, so the box is fixed
@@ -59,10 +61,11 @@ class MixedField(torch.nn.Module):
         network: the residual, or None for the coarse-only field.
         trunc: the residual's truncation ``tr`` in metres.
         network_only: drop the coarse base (the network learns everything: the ablation).
+        partial: read partly observed coarse points from their observed corners (see the module note).
     """
 
     def __init__(self, coarse: CoarseGrid | None, network: ResidualField | None, trunc: float,
-                 network_only: bool = False):
+                 network_only: bool = False, partial: bool = False):
         super().__init__()
         if network is None and (network_only or coarse is None):
             raise ValueError("a field needs a coarse base, a network, or both")
@@ -70,6 +73,7 @@ class MixedField(torch.nn.Module):
         self.network = network
         self.trunc = float(trunc)
         self.network_only = bool(network_only)
+        self.partial = bool(partial)
 
     @classmethod
     def from_config(cls, cfg: Config, coarse: CoarseGrid, centre: np.ndarray, residual: bool = True,
@@ -81,18 +85,18 @@ class MixedField(torch.nn.Module):
             network = ResidualField.from_config(cfg.residual, lo, hi)
             if cfg.residual.hash_kernel == "taichi":
                 network.grid.interp = taichi_hash_interp
-        return cls(coarse, network, cfg.residual.trunc, network_only)
+        return cls(coarse, network, cfg.residual.trunc, network_only, cfg.residual.partial_coarse)
 
     @property
     def has_network(self) -> bool:
         return self.network is not None
 
     def coarse_base(self, points: Tensor, clamp: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
-        """(tsdf [N] rescaled and clamped to [-clamp, clamp], rgb [N, 3], valid [N]), differentiable in
-        the points. The Taichi query runs under :data:`~taichi_remix.backend.TAICHI_LOCK`."""
+        """(tsdf [N] rescaled and clamped to [-clamp, clamp], rgb [N, 3], valid [N]: all 8 corners
+        observed), differentiable in the points. The Taichi query runs under :data:`~taichi_remix.backend.TAICHI_LOCK`."""
         vol = self.coarse.volume
         with section("coarse query"), TAICHI_LOCK:
-            raw, rgb, valid = query(vol, points)
+            raw, rgb, valid = query(vol, points, partial=self.partial)
         return (raw * (vol.trunc / self.trunc)).clamp(-clamp, clamp), rgb, valid
 
     def evaluate(self, points: Tensor, amplification: float = 1.0) -> FieldValues:

@@ -16,12 +16,25 @@ from .layout import decode_tsdf
 from .sparse import SparseVolume
 
 
+PARTIAL_MIN_WEIGHT = 0.1
+"""A partial query (:func:`query` with ``partial``) answers from the observed corners when they carry at
+least this share of the trilinear weight."""
+
+
 @ti.func
 def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.template()):
     """(valid, tsdf, d tsdf / dx [3], rgb [3], d rgb / dx [3x3]) at world point ``x`` (vector of ``real``).
 
     Colour and its Jacobian are computed only when ``with_color`` (and the volume has colour).
     """
+    return trilinear_over(vol, x, real, with_color, False)
+
+
+@ti.func
+def trilinear_over(vol: ti.template(), x, real: ti.template(), with_color: ti.template(), partial: ti.template()):
+    """:func:`trilinear`; with ``partial``, a point with some corners unobserved (still not valid) gets the
+    trilinear interpolant renormalised over its observed corners, and its gradient, when they carry at
+    least :data:`PARTIAL_MIN_WEIGHT` of the weight."""
     g = x * (1.0 / vol.voxel_size)
     base = ti.floor(g, ti.i32)
     f = g - base
@@ -30,6 +43,8 @@ def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.templat
     grad = ti.Vector.zero(real, 3)
     rgb = ti.Vector.zero(real, 3)
     jac = ti.Matrix.zero(real, 3, 3)
+    wsum = ti.cast(0.0, real)
+    dwsum = ti.Vector.zero(real, 3)
     for c in ti.static(range(8)):
         off = ti.Vector([(c >> 2) & 1, (c >> 1) & 1, c & 1])
         voxel = base + off
@@ -43,6 +58,8 @@ def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.templat
             value = ti.cast(vol.fields.tsdf[s], real)
             tsdf += w * value
             grad += dw * value
+            wsum += w
+            dwsum += dw
             if ti.static(vol.with_color and with_color):
                 col = ti.cast(vol.fields.color[s], real)
                 rgb += w * col
@@ -50,10 +67,22 @@ def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.templat
         else:
             valid = 0
     if not valid:
-        tsdf = 1.0
-        grad = ti.Vector.zero(real, 3)
-        rgb = ti.Vector.zero(real, 3)
-        jac = ti.Matrix.zero(real, 3, 3)
+        if ti.static(partial):
+            if wsum >= PARTIAL_MIN_WEIGHT:
+                tsdf /= wsum
+                grad = (grad - tsdf * dwsum) / wsum
+                rgb /= wsum
+                jac = (jac - rgb.outer_product(dwsum)) / wsum
+            else:
+                tsdf = 1.0
+                grad = ti.Vector.zero(real, 3)
+                rgb = ti.Vector.zero(real, 3)
+                jac = ti.Matrix.zero(real, 3, 3)
+        else:
+            tsdf = 1.0
+            grad = ti.Vector.zero(real, 3)
+            rgb = ti.Vector.zero(real, 3)
+            jac = ti.Matrix.zero(real, 3, 3)
     return valid, tsdf, grad, rgb, jac
 
 
@@ -84,14 +113,14 @@ def trilinear_tsdf(vol: ti.template(), x):
 
 
 @functools.cache
-def _query_kernel(real):
+def _query_kernel(real, partial: bool):
     @ti.kernel
     def kernel(vol: ti.template(), points: ti.types.ndarray(), tsdf: ti.types.ndarray(),
                grad: ti.types.ndarray(), rgb: ti.types.ndarray(), jac: ti.types.ndarray(),
                valid: ti.types.ndarray()):
         for i in range(points.shape[0]):
             x = ti.Vector([points[i, 0], points[i, 1], points[i, 2]], dt=real)
-            ok, t, g, c, J = trilinear(vol, x, real, True)
+            ok, t, g, c, J = trilinear_over(vol, x, real, True, partial)
             valid[i] = ok
             tsdf[i] = t
             for a in ti.static(range(3)):
@@ -106,12 +135,13 @@ def _query_kernel(real):
 _REAL = {torch.float32: ti.f32, torch.float64: ti.f64}
 
 
-def query_with_gradients(vol: SparseVolume, points: torch.Tensor):
+def query_with_gradients(vol: SparseVolume, points: torch.Tensor, partial: bool = False):
     """Raw trilinear query: (tsdf [N], grad [N, 3], rgb [N, 3] | None, jac [N, 3, 3] | None, valid [N] bool).
 
     Args:
         vol: the volume.
         points: [N, 3] float32 or float64 world metres, contiguous, on the volume's device.
+        partial: answer invalid points from their observed corners (:func:`trilinear_over`).
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be [N, 3], got {tuple(points.shape)}")
@@ -125,18 +155,18 @@ def query_with_gradients(vol: SparseVolume, points: torch.Tensor):
     jac = torch.empty(n, 3, 3, **opts) if vol.with_color else torch.empty(1, 3, 3, **opts)
     valid = torch.empty(n, dtype=torch.int32, device=points.device)
     if n:
-        _query_kernel(_REAL[points.dtype])(vol, points, tsdf, grad, rgb, jac, valid)
+        _query_kernel(_REAL[points.dtype], bool(partial))(vol, points, tsdf, grad, rgb, jac, valid)
     if not vol.with_color:
         rgb = jac = None
     return tsdf, grad, rgb, jac, valid.bool()
 
 
 class TrilinearQuery(torch.autograd.Function):
-    """tsdf, rgb, valid = TrilinearQuery.apply(points, vol); differentiable in ``points``."""
+    """tsdf, rgb, valid = TrilinearQuery.apply(points, vol, partial); differentiable in ``points``."""
 
     @staticmethod
-    def forward(ctx, points: torch.Tensor, vol: SparseVolume):  # type: ignore[override]
-        tsdf, grad, rgb, jac, valid = query_with_gradients(vol, points)
+    def forward(ctx, points: torch.Tensor, vol: SparseVolume, partial: bool):  # type: ignore[override]
+        tsdf, grad, rgb, jac, valid = query_with_gradients(vol, points, partial)
         ctx.save_for_backward(grad, jac if jac is not None else grad.new_zeros(0))
         ctx.mark_non_differentiable(valid)
         if rgb is None:
@@ -149,15 +179,18 @@ class TrilinearQuery(torch.autograd.Function):
         g_points = g_tsdf[:, None] * grad
         if g_rgb is not None and jac.numel():
             g_points = g_points + torch.einsum("nc,ncd->nd", g_rgb, jac)
-        return g_points, None
+        return g_points, None, None
 
 
-def query(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def query(vol: SparseVolume, points: torch.Tensor, partial: bool = False
+          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Trilinear TSDF [N] (truncation units), RGB [N, 3] and validity [N] at world ``points`` [N, 3].
 
     Differentiable with respect to ``points`` (float32 or float64 torch tensor on the volume's device).
+    ``partial``: an invalid point with enough observed corners reads their renormalised interpolant
+    (:func:`trilinear_over`) instead of TSDF 1 and colour 0.
     """
-    return TrilinearQuery.apply(points, vol)
+    return TrilinearQuery.apply(points, vol, partial)
 
 
 @ti.func
