@@ -26,7 +26,8 @@ def volume():
 
 def reference_trilinear(blocks, voxel, points, partial=False):
     """NumPy trilinear interpolation over exported blocks: (valid, tsdf, rgb); with ``partial``, invalid
-    points with observed corners of enough weight get the interpolant renormalised over those."""
+    points with observed corners of enough weight get the interpolant renormalised over those. Colour is
+    renormalised over the voxels with a colour weight."""
     from taichi_remix.volume.query import PARTIAL_MIN_WEIGHT
 
     lookup = {tuple(c): i for i, c in enumerate(blocks.coords)}
@@ -39,14 +40,14 @@ def reference_trilinear(blocks, voxel, points, partial=False):
         row = lookup[b]
         if blocks.weight[row, i, j, k] <= 0:
             return None
-        return blocks.tsdf[row, i, j, k], blocks.color[row, i, j, k]
+        return blocks.tsdf[row, i, j, k], blocks.color[row, i, j, k], blocks.color_weight[row, i, j, k] > 0
 
     out = []
     for p in points:
         g = p / voxel
         base = np.floor(g).astype(int)
         f = g - base
-        tsdf, rgb, ok, wsum = 0.0, np.zeros(3), True, 0.0
+        tsdf, rgb, ok, wsum, csum = 0.0, np.zeros(3), True, 0.0, 0.0
         for c in range(8):
             off = np.array([(c >> 2) & 1, (c >> 1) & 1, c & 1])
             value = voxel_value(base + off)
@@ -55,12 +56,16 @@ def reference_trilinear(blocks, voxel, points, partial=False):
                 continue
             w = np.prod(np.where(off, f, 1 - f))
             tsdf += w * value[0]
-            rgb += w * value[1]
             wsum += w
+            if value[2]:  # colour is interpolated over the voxels that observed one
+                rgb += w * value[1]
+                csum += w
+        if csum >= PARTIAL_MIN_WEIGHT:
+            rgb = rgb / csum
         if ok:
             out.append((True, tsdf, rgb))
         elif partial and wsum >= PARTIAL_MIN_WEIGHT:
-            out.append((False, tsdf / wsum, rgb / wsum))
+            out.append((False, tsdf / wsum, rgb))
         else:
             out.append((False, 1.0, np.zeros(3)))
     return out

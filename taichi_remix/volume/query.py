@@ -4,7 +4,9 @@
 ndarray arguments) and is differentiable with respect to the points through :class:`TrilinearQuery`:
 the kernel computes the analytic gradient of the trilinear interpolant in the forward pass and the
 backward pass multiplies it with the incoming gradient. A point is valid when all 8 surrounding voxels
-are observed (weight > 0); invalid points return TSDF 1, colour 0 and zero gradient.
+are observed (weight > 0); invalid points return TSDF 1, colour 0 and zero gradient (unless the query is
+partial). Colour is interpolated over the voxels that observed one: a voxel fused only outside the
+truncation band has a TSDF but no colour, and averaging its zero in would darken the band's edges.
 """
 
 import functools
@@ -34,7 +36,8 @@ def trilinear(vol: ti.template(), x, real: ti.template(), with_color: ti.templat
 def trilinear_over(vol: ti.template(), x, real: ti.template(), with_color: ti.template(), partial: ti.template()):
     """:func:`trilinear`; with ``partial``, a point with some corners unobserved (still not valid) gets the
     trilinear interpolant renormalised over its observed corners, and its gradient, when they carry at
-    least :data:`PARTIAL_MIN_WEIGHT` of the weight."""
+    least :data:`PARTIAL_MIN_WEIGHT` of the weight. Colour is always renormalised over the corners that
+    observed a colour (colour is fused inside the truncation band only), when they carry that share."""
     g = x * (1.0 / vol.voxel_size)
     base = ti.floor(g, ti.i32)
     f = g - base
@@ -45,6 +48,8 @@ def trilinear_over(vol: ti.template(), x, real: ti.template(), with_color: ti.te
     jac = ti.Matrix.zero(real, 3, 3)
     wsum = ti.cast(0.0, real)
     dwsum = ti.Vector.zero(real, 3)
+    csum = ti.cast(0.0, real)
+    dcsum = ti.Vector.zero(real, 3)
     for c in ti.static(range(8)):
         off = ti.Vector([(c >> 2) & 1, (c >> 1) & 1, c & 1])
         voxel = base + off
@@ -61,18 +66,23 @@ def trilinear_over(vol: ti.template(), x, real: ti.template(), with_color: ti.te
             wsum += w
             dwsum += dw
             if ti.static(vol.with_color and with_color):
-                col = ti.cast(vol.fields.color[s], real)
-                rgb += w * col
-                jac += col.outer_product(dw)
+                if vol.fields.color_weight[s] > 0:
+                    col = ti.cast(vol.fields.color[s], real)
+                    rgb += w * col
+                    jac += col.outer_product(dw)
+                    csum += w
+                    dcsum += dw
         else:
             valid = 0
+    if ti.static(vol.with_color and with_color):
+        if csum >= PARTIAL_MIN_WEIGHT:  # over the voxels that observed a colour
+            rgb /= csum
+            jac = (jac - rgb.outer_product(dcsum)) / csum
     if not valid:
         if ti.static(partial):
             if wsum >= PARTIAL_MIN_WEIGHT:
                 tsdf /= wsum
                 grad = (grad - tsdf * dwsum) / wsum
-                rgb /= wsum
-                jac = (jac - rgb.outer_product(dwsum)) / wsum
             else:
                 tsdf = 1.0
                 grad = ti.Vector.zero(real, 3)
