@@ -3,7 +3,7 @@
 import numpy as np
 
 from scenes import plane_depth
-from taichi_remix.geometry import Intrinsics, make_pose
+from taichi_remix.geometry import Intrinsics
 from taichi_remix.mapping.support import supported, view_counts
 from taichi_remix.volume.coarse import depth_range, subsample
 

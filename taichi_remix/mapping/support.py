@@ -20,9 +20,9 @@ range, *unknown* when the pixel has no depth. A point is supported when
   sees it free or behind; or
 - it lies in a hole: unknown to some keyframe, free, behind and near in none.
 
-Measured on the quick-start room (60 noise-free frames) and a Kinect-noise apartment (120 frames,
-tracked), against the mixed mesh untrimmed: accuracy 0.65 -> 0.55 cm and 0.75 -> 0.66 cm at the same
-completion ratio within 0.4 points (``bench/ablation_map.py``).
+Measured by ``bench/meshes.py`` (tracked poses) on the quick-start room (60 noise-free frames) and a
+Kinect-noise apartment (120 frames), against the mixed mesh untrimmed: accuracy 0.67 -> 0.55 cm and
+0.71 -> 0.62 cm, the completion ratio 0.1-0.3 points lower.
 """
 
 from collections.abc import Iterable

@@ -17,7 +17,6 @@ i.e. towards the cameras that saw the surface.
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from skimage.measure import marching_cubes
 
 from .layout import BLOCK
