@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmarks: the cached synthetic sequences and peak memory."""
+"""Helpers shared by the benchmarks: the cached synthetic sequences, a reference surface fused at the
+reference poses, and peak memory."""
 
 import os
 import resource
@@ -35,3 +36,58 @@ def synthetic(args) -> str:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return str(path)
+
+
+def depth_cut(seq_path: str, frames: int, max_depth: float, out: Path) -> str:
+    """A copy of a sequence in ``out`` whose first ``frames`` depth images read nothing beyond
+    ``max_depth`` metres: the range both systems of a bench fuse (Open3D's depth_max, our
+    ``sensor.max_depth``), so that the reference fused from it and `taichi-remix eval`'s culling by its
+    depth judge the same surfaces the systems could see."""
+    import cv2
+    import numpy as np
+
+    from taichi_remix.io.sequence import open_sequence
+
+    seq, root = open_sequence(seq_path), Path(seq_path).resolve()  # the folder given (with its camera files)
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(root, out)
+    for record in seq.records[:frames]:
+        path = out / record.depth_path.resolve().relative_to(root)
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        raw[raw.astype(np.float64) > max_depth * seq.depth_scale] = 0
+        if not cv2.imwrite(str(path), raw):
+            raise SystemExit(f"{path}: cannot write the cut depth image")
+    return str(out)
+
+
+def fused_reference(seq_path: str, frames: int, out: Path, voxel: float = 0.01, max_depth: float = 10.0) -> Path:
+    """The reference surface of a sequence without a ground-truth mesh (real frames): its first ``frames``
+    frames fused at their reference poses by Open3D's VoxelBlockGrid (``voxel``, Open3D's default
+    truncation of 8 voxels, depth up to ``max_depth``, every observed voxel kept), written as PLY to
+    ``out``."""
+    import numpy as np
+    import open3d as o3d
+    import open3d.core as o3c
+    import trimesh
+
+    from taichi_remix.io.sequence import open_sequence
+
+    seq = open_sequence(seq_path)
+    device = o3c.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32),
+                                        ((1), (1), (3)), voxel, 8, 100_000, device)
+    K = o3c.Tensor(np.asarray(seq.intrinsics.K, dtype=np.float64))
+    for i, frame in zip(range(frames), seq):
+        if frame.gt_pose is None:
+            raise SystemExit(f"{seq_path}: frame {i} has no reference pose to fuse the reference surface at")
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.round(frame.depth * 1000.0).astype(np.uint16)))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.rgb)))
+        extrinsic = o3c.Tensor(np.linalg.inv(frame.gt_pose), o3c.Dtype.Float64)
+        blocks = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1000.0, max_depth)
+        vbg.integrate(blocks, depth, color, K, extrinsic, 1000.0, max_depth)
+    mesh = vbg.extract_triangle_mesh(weight_threshold=0.5).to_legacy()
+    tmp = out.with_name(out.name + ".tmp.ply")
+    trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=False).export(tmp)
+    os.replace(tmp, out)
+    return out

@@ -5,13 +5,18 @@ Each system runs in its own process with the same thread count: ``fuse --preset 
 command a user runs, with its worker thread, warm-up and final mapping pass), and Open3D's dense-SLAM
 model as ``bench/track.py`` runs it (ray cast, point-to-plane odometry, integration at our voxel size and
 truncation), which also writes its mesh. Every run folder is then scored by ``taichi-remix eval`` with
-the same culling, so the trajectories and meshes are measured alike. Prints wall time per frame
+the same culling, so the trajectories and meshes are measured alike: against the sequence's
+gt_mesh.ply, or on real frames without one against a TSDF that Open3D fuses at the reference poses
+(``--reference fused``; 1 cm voxels, every observed voxel kept). Then all three read a copy of the
+sequence whose depth stops at ``--max-depth`` (6 m: where both systems cut), so the reference holds what
+the systems could fuse and the culling keeps what they saw. Prints wall time per frame
 (taichi-remix: from the first frame to the end of the final mapping pass, i.e. before meshing; Open3D:
 its per-frame total), the ratio to Open3D, ATE, the mesh's accuracy, completion and F1 at 5 cm, and
 peak memory.
 
     python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
     python bench/online.py --frames 60 --width 320 --height 240 --presets lite
+    python bench/online.py --seq ../shared/data/3dmatch_seq01_nvblox --frames 3 --presets lite
 
 On a short sequence the warm-up (200 steps) and the final pass (100 steps) dominate taichi-remix's time
 per frame; they are paid once per run.
@@ -26,7 +31,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import synthetic
+import numpy as np
+
+from common import depth_cut, fused_reference, synthetic
 
 BENCH = Path(__file__).resolve().parent
 
@@ -38,8 +45,10 @@ def _run(cmd: list[str], env: dict) -> float:
     return time.perf_counter() - t0
 
 
-def _evaluate(folder: Path, seq: str, env: dict) -> dict:
-    _run([sys.executable, "-m", "taichi_remix", "eval", str(folder), "--gt", seq, "--render-every", "1000000"], env)
+def _evaluate(folder: Path, seq: str, reference: Path | None, env: dict) -> dict:
+    gt_mesh = ["--gt-mesh", str(reference)] if reference else []
+    _run([sys.executable, "-m", "taichi_remix", "eval", str(folder), "--gt", seq, "--render-every", "1000000"]
+         + gt_mesh, env)
     return json.loads((folder / "metrics.json").read_text())
 
 
@@ -67,6 +76,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--presets", nargs="+", default=["lite", "full"], choices=["lite", "full"])
     ap.add_argument("--out", help="folder for the run folders (default: a new temporary folder)")
+    ap.add_argument("--reference", choices=["auto", "fused"], default="auto",
+                    help="surface the meshes are scored against: the sequence's gt_mesh.ply (auto, when it has "
+                         "one) or a TSDF fused at the reference poses (fused; auto without gt_mesh.ply)")
+    ap.add_argument("--max-depth", type=float, default=6.0,
+                    help="with a fused reference: depth cut-off of the sequence copy all systems read (metres)")
     args = ap.parse_args()
 
     seq = args.seq or synthetic(args)
@@ -80,13 +94,20 @@ def main() -> None:
     from taichi_remix.config_files import dataset_config_for
     from taichi_remix.io.sequence import detect_layout
 
+    reference = None
+    if args.reference == "fused" or not (Path(seq) / "gt_mesh.ply").is_file():
+        seq = depth_cut(seq, args.frames, args.max_depth, out / "sequence")
+        reference = fused_reference(seq, args.frames, out / "reference.ply", max_depth=args.max_depth)
     config = dataset_config_for(detect_layout(seq), Path(seq)) or "full"  # Open3D at its voxel and truncation
+    # Open3D keeps voxels of weight > 3 (its default), none of a model of 3 frames: short ones keep all
+    o3d_weight = 3.0 if args.frames > 10 else 0.5
     o3d_dir = out / "open3d"
     o3d_dir.mkdir(exist_ok=True)
     track = subprocess.run([sys.executable, str(BENCH / "track.py"), "--worker", "open3d", "--seq", seq, "--frames",
                             str(args.frames), "--threads", str(args.threads), "--preset", "full", "--config",
                             config, "--out", str(o3d_dir),
-                            "--mesh", str(o3d_dir / "mesh.ply"), "--o3d-blocks", "10000"],
+                            "--mesh", str(o3d_dir / "mesh.ply"), "--o3d-blocks", "10000",
+                            "--o3d-mesh-weight", str(o3d_weight)],
                            check=True, env=env, capture_output=True, text=True)
     o3d = json.loads(track.stdout.strip().splitlines()[-1])
     os.replace(o3d["trajectory"], o3d_dir / "traj.txt")
@@ -94,19 +115,22 @@ def main() -> None:
 
     write_record(o3d_dir, Path(seq), {"dataset": None, "intrinsics": None, "depth_scale": None, "start": 0, "stride": 1,
                                           "max_frames": args.frames, "tolerance": 0.02}, command="open3d frame-to-model")  # for eval
-    o3d_ms = o3d["total_ms"]["mean"]
-    rows = [_row("Open3D", o3d_ms, _evaluate(o3d_dir, seq, env), o3d["peak_rss_mib"], None)]
+    o3d_ms = o3d["total_ms"]["mean"] if o3d["total_ms"]["n"] else float(np.mean(o3d["per_frame_total_ms"]))
+    rows = [_row("Open3D", o3d_ms, _evaluate(o3d_dir, seq, reference, env), o3d["peak_rss_mib"], None)]
 
     for preset in args.presets:
         folder = out / preset
         _run([sys.executable, "-m", "taichi_remix", "--threads", str(args.threads), "fuse", seq, "--out", str(folder),
               "--preset", preset, "--no-eval", "--max-frames", str(args.frames)], env)
-        metrics = _evaluate(folder, seq, env)  # keeps the run entry fuse wrote: wall time, frames, memory
+        metrics = _evaluate(folder, seq, reference, env)  # keeps the run entry fuse wrote: wall time, frames, memory
         run = metrics["run"]
         ms = 1e3 * run["wall_s"] / run["frames"]
         rows.append(_row(f"taichi {preset}", ms, metrics, run["peak_rss_mib"], o3d_ms))
 
-    print(f"{o3d['frames']} frames of {seq}; {args.threads} threads; eval culled every 5th frame, F1 at 5 cm")
+    against = (f"a TSDF fused at the reference poses ({reference}; depth cut at {args.max_depth:g} m)"
+               if reference else "gt_mesh.ply")
+    print(f"{o3d['frames']} frames of {seq}; {args.threads} threads; meshes against {against}, culled by every "
+          f"5th frame, F1 at 5 cm; Open3D's mesh: voxels of weight > {o3d_weight:g}")
     print(f"{'system':14s} {'ms/frame':>10s} {'ratio':>6s} {'ATE cm':>7s} {'acc cm':>8s} {'comp cm':>9s} "
           f"{'F1':>6s} {'RSS MiB':>9s}")
     print("\n".join(rows))

@@ -147,9 +147,10 @@ def run_open3d(args, cfg, seq) -> dict:
     if args.mesh:  # the model's mesh, for bench/online.py's evaluation (not timed)
         import trimesh
 
-        mesh = model.voxel_grid.extract_triangle_mesh().to_legacy()
-        if len(mesh.triangles) == 0:  # its default weight threshold (3) keeps nothing of a 1-2 frame model
-            print(f"Open3D's model holds no surface of weight 3 yet: no {args.mesh}", file=sys.stderr)
+        mesh = model.voxel_grid.extract_triangle_mesh(weight_threshold=args.o3d_mesh_weight).to_legacy()
+        if len(mesh.triangles) == 0:
+            print(f"Open3D's model holds no surface of weight {args.o3d_mesh_weight} yet: no {args.mesh}",
+                  file=sys.stderr)
         else:
             colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).astype(np.uint8)
             trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), vertex_colors=colors,
@@ -256,6 +257,7 @@ def main() -> None:
     parser.add_argument("--out", help="folder for the trajectories (default: a new temporary folder)")
     parser.add_argument("--worker", choices=["taichi", "open3d"], help=argparse.SUPPRESS)
     parser.add_argument("--mesh", help=argparse.SUPPRESS)  # the Open3D worker writes its mesh there
+    parser.add_argument("--o3d-mesh-weight", type=float, default=3.0, help=argparse.SUPPRESS)  # Open3D's default
     parser.add_argument("--trunc-voxels", type=float, default=0.0, help=argparse.SUPPRESS)  # Open3D's; 0: ours
     args = parser.parse_args()
     if args.worker:

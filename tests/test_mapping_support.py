@@ -4,7 +4,7 @@ import numpy as np
 
 from scenes import plane_depth
 from taichi_remix.geometry import Intrinsics
-from taichi_remix.mapping.support import supported, view_counts
+from taichi_remix.mapping.support import supported, view_counts, with_ring
 from taichi_remix.volume.coarse import depth_range, subsample
 
 INTR = Intrinsics(80.0, 80.0, 39.5, 29.5, 80, 60)
@@ -74,3 +74,13 @@ def test_depth_range_keeps_a_structure_thinner_than_the_reduction():
     np.testing.assert_allclose(r[:, 0], [[3.0, 3.0], [3.0, 3.0]])
     np.testing.assert_allclose(r[0, 2], [0.0, 0.0])
     np.testing.assert_allclose(r[1, 2], [3.0, 3.0])
+
+
+def test_the_ring_adds_the_faces_sharing_a_vertex_with_a_kept_face_and_no_others():
+    # a strip of 6 triangles over vertices 0..7: face k = (k, k + 1, k + 2)
+    faces = np.array([[k, k + 1, k + 2] for k in range(6)])
+    keep = np.zeros(6, bool)
+    keep[0] = True  # vertices 0, 1, 2: faces 1 and 2 share a vertex with it, face 3 does not
+    assert with_ring(faces, keep).tolist() == [True, True, True, False, False, False]
+    assert not with_ring(faces, np.zeros(6, bool)).any()
+    assert with_ring(np.zeros((0, 3), np.int64), np.zeros(0, bool)).shape == (0,)

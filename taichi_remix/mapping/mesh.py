@@ -9,7 +9,12 @@ observed by the coarse grid or not: limiting it to where the coarse base is insi
 kept the residual from filling the coarse grid's unobserved border cells (on the quick-start room:
 accuracy 1.82 -> 0.65 cm, completion ratio at 5 cm 87.6 -> 99.3 %). Marching cubes (scikit-image) runs
 per chunk; vertices on shared chunk borders are welded; faces whose vertices the keyframes do not
-support (:mod:`.support`: stray sheets in free space, shells behind walls) are dropped. Vertex colours
+support (:mod:`.support`: stray sheets in free space, shells behind walls) are dropped, except those
+touching a supported face (one ring of faces: the test sees the keyframes at a quarter of their
+resolution, about 4 cm a pixel at 3 m, so its edges are that uncertain). A band of 0.8 rather than
+0.5 reaches the boards inside a shelf, where the coarse base is deep in its truncation; with the ring,
+on the quick-start room (``bench/meshes.py``): completion ratio at 5 cm 98.8 -> 99.2 %, F1 0.994 ->
+0.996, accuracy 0.55 -> 0.57 cm (the fine TSDF: 99.4 %, 0.997, 0.55 cm). Vertex colours
 come from the field's colour branch, normals from its gradient (towards free space). The coarse-only
 field (``MixedField`` without network) is meshed by the same code at the same resolution, where the
 coarse grid observed all 8 corners of a cube: the fair baseline of the tests and the ablation.
@@ -21,6 +26,7 @@ uniform samples find the first surface crossing, then ``surface_samples`` around
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from ..geometry import Intrinsics, pixel_rays
@@ -28,7 +34,7 @@ from ..nn.render import composite, render_weights, sample_depths
 from ..volume.layout import BLOCK
 from ..volume.mesh import Mesh, assemble, cube_observed
 from .field import MixedField, torch_threads
-from .support import View, supported
+from .support import View, supported, with_ring
 
 BRICK = 8
 """Grid cells per brick edge."""
@@ -99,7 +105,7 @@ def active_bricks(field: MixedField, spacing: float, band: float) -> np.ndarray:
     return np.unique(np.concatenate(found), axis=0)
 
 
-def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.5, batch: int = 65536,
+def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.8, batch: int = 65536,
                with_color: bool = True, threads: int | None = None, support: bool = True) -> Mesh:
     """Marching-cubes mesh of the field's zero level set near the coarse surface (see the module note).
 
@@ -109,8 +115,8 @@ def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.5, batc
         batch: points per network call.
         threads: torch threads while meshing (None: unchanged).
         support: keep only the faces the keyframes support (:func:`.support.supported`, with the
-            field's truncation as the margin: the band where the TSDF loss reached the network); False
-            keeps every face (for studies).
+            field's truncation as the margin: the band where the TSDF loss reached the network) and
+            the faces touching them; False keeps every face (for studies).
     """
     with torch_threads(threads):
         mesh = _mixed_mesh(field, spacing, band, batch)
@@ -118,11 +124,30 @@ def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.5, batc
             views = keyframe_views(field)
             if views:
                 ok = supported(mesh.vertices, views, field.trunc)
-                mesh = mesh.subset(ok[mesh.faces].all(1))
+                mesh = mesh.subset(with_ring(mesh.faces, ok[mesh.faces].all(1)))
         if with_color and len(mesh.vertices):
-            _, rgb = _eval(field, mesh.vertices, batch)
-            mesh = Mesh(mesh.vertices, mesh.faces, np.clip(rgb, 0.0, 1.0).astype(np.float32), mesh.normals)
+            mesh = Mesh(mesh.vertices, mesh.faces, _vertex_colors(field, mesh.vertices, batch), mesh.normals)
         return mesh
+
+
+def _vertex_colors(field: MixedField, vertices: np.ndarray, batch: int) -> np.ndarray:
+    """[V, 3] colours from the field's colour branch; a vertex it leaves black where no coarse voxel around
+    it observed a colour (the residual alone, far from any colour the loss reached) takes the colour of
+    the nearest vertex with an observed one."""
+    _, rgb = _eval(field, vertices, batch)
+    rgb = np.clip(rgb, 0.0, 1.0).astype(np.float32)
+    black = np.all(rgb < 1e-3, axis=1)
+    if field.coarse is None or not black.any():
+        return rgb
+    with torch.no_grad():
+        base = np.concatenate([field.coarse_base(torch.from_numpy(vertices[i:i + batch].astype(np.float32)))[1]
+                               .numpy() for i in range(0, len(vertices), batch)])
+    unobserved = np.all(base == 0, axis=1)
+    fill = black & unobserved
+    if fill.any() and not unobserved.all():
+        _, nearest = cKDTree(vertices[~unobserved]).query(vertices[fill])
+        rgb[fill] = rgb[~unobserved][nearest]
+    return rgb
 
 
 def _mixed_mesh(field: MixedField, spacing: float, band: float, batch: int) -> Mesh:

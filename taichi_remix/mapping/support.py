@@ -20,9 +20,10 @@ range, *unknown* when the pixel has no depth. A point is supported when
   sees it free or behind; or
 - it lies in a hole: unknown to some keyframe, free, behind and near in none.
 
-Measured by ``bench/meshes.py`` (tracked poses) on the quick-start room (60 noise-free frames) and a
-Kinect-noise apartment (120 frames), against the mixed mesh untrimmed: accuracy 0.67 -> 0.55 cm and
-0.71 -> 0.62 cm, the completion ratio 0.1-0.3 points lower.
+:func:`with_ring` then keeps the faces touching a supported one. Measured by ``bench/meshes.py``
+(tracked poses) on the quick-start room (60 noise-free frames) and a Kinect-noise apartment (120
+frames), against the mixed mesh untrimmed: accuracy 0.67 -> 0.57 cm and 0.69 -> 0.62 cm, the completion
+ratio 0.1 points lower.
 """
 
 from collections.abc import Iterable
@@ -69,3 +70,10 @@ def supported(points: np.ndarray, views: Iterable[View], margin: float) -> np.nd
     thin = (c["near_range"] > 0) & (c["free"] == 0) & (c["behind"] == 0)
     hole = (c["near_range"] == 0) & (c["unknown"] > 0) & (c["free"] == 0) & (c["behind"] == 0)
     return observed | thin | hole
+
+
+def with_ring(faces: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """[F] bool: the ``keep`` faces of ``faces`` [F, 3] and every face sharing a vertex with one."""
+    touched = np.zeros(int(faces.max()) + 1 if len(faces) else 0, bool)
+    touched[faces[keep].ravel()] = True
+    return keep | touched[faces].any(1)
