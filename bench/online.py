@@ -121,7 +121,7 @@ def main() -> None:
     for preset in args.presets:
         folder = out / preset
         _run([sys.executable, "-m", "taichi_remix", "--threads", str(args.threads), "fuse", seq, "--out", str(folder),
-              "--preset", preset, "--no-eval", "--max-frames", str(args.frames)], env)
+              "--preset", preset, "--no-eval", "--max-frames", str(args.frames), "--force"], env)
         metrics = _evaluate(folder, seq, reference, env)  # keeps the run entry fuse wrote: wall time, frames, memory
         run = metrics["run"]
         ms = 1e3 * run["wall_s"] / run["frames"]

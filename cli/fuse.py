@@ -12,18 +12,21 @@ from typing import TYPE_CHECKING, Any
 import click
 from click.core import ParameterSource
 
+from taichi_remix.errors import UserError
 from taichi_remix.profiling import PROFILE, section
+from taichi_remix.run_folder import CHECKPOINT, RECORD, RunLock
 
 from .options import config_options, open_from_options, sequence_options
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from taichi_remix.backend import Backend
     from taichi_remix.config import Config
-    from taichi_remix.io.frame import Sequence
+    from taichi_remix.io.frame import Frame, Sequence
     from taichi_remix.slam import Reconstruction
 
 ATE_EVERY = 10  # frames between running-ATE updates on the progress line
-CHECKPOINT = Path("checkpoint") / "state.pt"
 RESIDUAL_STATE = Path("checkpoint") / "residual.pt"
 RUN_SETTINGS = ("poses", "out", "residual", "ba", "preset", "config_file", "overrides", "dataset", "intrinsics",
                 "depth_scale", "start", "stride", "max_frames", "tolerance")  # fixed by the run: not with --resume
@@ -40,6 +43,7 @@ class _Run:
     poses: str
     recon: Reconstruction
     backend: Backend
+    lock: RunLock
 
 
 @click.command()
@@ -55,6 +59,9 @@ class _Run:
 @click.option("--ba", type=click.Choice(["none", "tba", "rba"]), default=None,
               help="Bundle adjustment beside mapping: residual pose MLP (rba), free per-keyframe poses "
                    "(tba) or none. Default: ba.mode of the config (rba).")
+@click.option("--force", is_flag=True,
+              help="Replace the previous run in --out (a folder with run.json); without it fuse refuses a "
+                   "folder that is not empty.")
 @click.option("--resume", type=click.Path(file_okay=False, path_type=Path), default=None, metavar="RUN_DIR",
               help="Continue the interrupted run in RUN_DIR from its last checkpoint, with its own sequence "
                    "(SEQ, when given, is where that sequence lives now), config and options.")
@@ -70,7 +77,7 @@ class _Run:
 @config_options
 @click.pass_context
 def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, residual: str | None,
-         ba: str | None, resume: Path | None, evaluate: bool, gt_mesh: Path | None, profile: bool, preset: str | None,
+         ba: str | None, force: bool, resume: Path | None, evaluate: bool, gt_mesh: Path | None, profile: bool, preset: str | None,
          config_file: str | None, overrides: tuple[str, ...], **seq_options) -> None:
     """Reconstruct the RGB-D sequence SEQ into OUT: traj.txt (TUM, one pose per input frame, after
     bundle adjustment), traj_frontend.txt (the poses as tracked), mesh.ply (the mixed field; with
@@ -83,19 +90,22 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
     ``taichi-remix eval``: metrics.json (with timing and peak memory), trajectory.png, mesh_error.ply,
     views/.
 
-    Every ``system.checkpoint_every`` keyframes the whole state goes to checkpoint/state.pt. Ctrl-C stops
-    after the current frame with a checkpoint and the trajectory so far (Ctrl-C twice aborts at once);
-    ``--resume OUT`` continues from the last checkpoint.
+    OUT must be new or empty (--force replaces a previous run there); one process at a time writes it.
+    Every ``system.checkpoint_every`` keyframes or ``system.checkpoint_seconds`` the whole state goes to
+    checkpoint/state.pt. Ctrl-C (or SIGTERM) stops after the current frame with a checkpoint and the
+    trajectory so far, or ends the final mapping pass at the next step and writes every output from the
+    state reached (twice aborts at once); ``--resume OUT`` continues from the last checkpoint (or starts
+    the run over in OUT when it was killed before one).
 
     \b
     Examples:
-      taichi-remix synth demo --frames 60 && taichi-remix fuse demo --out runs/demo
+      taichi-remix synth demo --frames 60 && taichi-remix fuse demo --out runs/demo --force
       taichi-remix fuse --resume runs/demo
     """
     if resume is None:
         if seq is None:
             raise click.UsageError("missing argument SEQ (or --resume RUN_DIR)")
-        run = _new_run(ctx, seq, poses, out, residual, ba, preset, config_file, overrides, seq_options)
+        run = _new_run(ctx, seq, poses, out, force, residual, ba, preset, config_file, overrides, seq_options)
     else:
         given = [f"--{name.replace('_', '-')}" for name in RUN_SETTINGS
                  if ctx.get_parameter_source(name) == ParameterSource.COMMANDLINE]
@@ -103,16 +113,30 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
             raise click.UsageError(f"--resume continues the run with its own settings; drop {', '.join(given)}")
         run = _resumed_run(ctx, resume, seq)
     PROFILE.reset()
-    if not _stream(run):
-        _write_partial(run)
-        sys.exit(130)
-    _write_outputs(run, evaluate, gt_mesh)
-    from taichi_remix.io.atomic import write_text_atomic
+    try:
+        with _stop_on_signals() as stop:
+            try:
+                finished = _stream(run, stop)
+            except UserError:  # a frame that cannot be read: keep the frames done, then say what failed
+                _write_partial(run, failed=True)
+                raise
+            if not finished:
+                _write_partial(run)
+                sys.exit(128 + stop.signal)
+        _write_outputs(run, evaluate, gt_mesh)
+        from taichi_remix.io.atomic import write_text_atomic
 
-    write_text_atomic(run.folder / "profile.csv", PROFILE.csv())  # now with the mesh and the evaluation
-    if profile:
-        click.echo(f"where the time went ({run.recon.next_frame} frames; the mapping worker's sections overlap "
-                   f"the frontend's):\n{PROFILE.table(run.recon.next_frame)}")
+        write_text_atomic(run.folder / "profile.csv", PROFILE.csv())  # now with the mesh and the evaluation
+        if profile:
+            click.echo(f"where the time went ({run.recon.next_frame} frames; the mapping worker's sections "
+                       f"overlap the frontend's):\n{PROFILE.table(run.recon.next_frame)}")
+        if stop.signal is not None:
+            steps = run.recon.backend.final_steps_done if run.recon.backend is not None else 0
+            click.echo(f"taichi-remix: {signal.Signals(stop.signal).name} during the final mapping pass: it "
+                       f"stopped after {steps} steps and every output holds the state reached", err=True)
+            sys.exit(128 + stop.signal)
+    finally:
+        run.lock.release()
 
 
 def default_preset(arch: str) -> str:
@@ -125,12 +149,13 @@ def default_preset(arch: str) -> str:
     return "lite" if arch == "cpu" else "full"
 
 
-def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, residual: str | None, ba: str | None,
+def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, force: bool, residual: str | None,
+             ba: str | None,
              preset: str | None, config_file: str | None, overrides: tuple[str, ...],
              seq_options: dict[str, Any]) -> _Run:
     from taichi_remix.backend import init_backend
+    from taichi_remix.config_checks import check_memory
     from taichi_remix.config_files import dataset_config_for, load_config, write_config
-    from taichi_remix.errors import UserError
     from taichi_remix.run_folder import make_run_dir, write_record
     from taichi_remix.slam import Reconstruction
 
@@ -140,69 +165,114 @@ def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, residu
     config_name = config_file or dataset_config_for(sequence.layout, sequence.path)
     flags = ([f"residual.enabled={residual == 'on'}"] if residual else []) + ([f"ba.mode={ba}"] if ba else [])
     cfg = load_config(preset, config_name, [*overrides, *flags])  # mistakes fail before Taichi starts
-    backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
-    if preset is None and config_file is None:
-        preset = default_preset(backend.arch)
-        cfg = load_config(preset, config_name, [*overrides, *flags])
-    folder = make_run_dir(out)
-    write_record(folder, seq, seq_options, command="fuse", poses=poses, preset=preset, config=config_name,
-                 overrides=[*overrides, *flags])
-    write_config(cfg, folder / "config.yaml", header=f"taichi-remix fuse {seq} --poses {poses}\n"
-                 f"preset {preset or 'default'}, config {config_name or 'none'}, overrides {list(overrides)}")
-    return _Run(folder, sequence, seq, cfg, poses, Reconstruction(cfg, ground_truth=poses == "gt"), backend)
+    check_memory(cfg, len(sequence), sequence.intrinsics.width, sequence.intrinsics.height)
+    folder, lock = make_run_dir(out, force=force, inputs=(seq, sequence.path))  # and so does the folder's
+    try:
+        backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
+        if preset is None and config_file is None:
+            preset = default_preset(backend.arch)
+            cfg = load_config(preset, config_name, [*overrides, *flags])
+        run_id = write_record(folder, seq, seq_options, sequence.fingerprint(), command="fuse", poses=poses,
+                              preset=preset, config=config_name, overrides=[*overrides, *flags])
+        write_config(cfg, folder / "config.yaml", header=f"taichi-remix fuse {seq} --poses {poses}\n"
+                     f"preset {preset or 'default'}, config {config_name or 'none'}, overrides {list(overrides)}")
+        recon = Reconstruction(cfg, ground_truth=poses == "gt")
+        recon.owner = {"run_id": run_id}
+    except BaseException:
+        lock.release()
+        raise
+    return _Run(folder, sequence, seq, cfg, poses, recon, backend, lock)
 
 
 def _resumed_run(ctx: click.Context, folder: Path, seq: Path | None) -> _Run:
     from taichi_remix.backend import init_backend
-    from taichi_remix.config_files import load_config
-    from taichi_remix.errors import UserError, notice
-    from taichi_remix.run_folder import read_record
+    from taichi_remix.config_files import changed_keys, load_config
+    from taichi_remix.errors import notice
+    from taichi_remix.run_folder import read_record, relocate_sequence
     from taichi_remix.slam import Reconstruction
 
     record = read_record(folder)
-    checkpoint = folder / CHECKPOINT
-    if not checkpoint.is_file():
-        raise UserError("no checkpoint to resume from (checkpoints are written every "
-                        "system.checkpoint_every keyframes and on Ctrl-C); run fuse again", path=folder)
-    options = dict(record["sequence"]["options"])
-    if options.get("intrinsics") is not None:
-        options["intrinsics"] = tuple(options["intrinsics"])
-    path = seq or Path(record["sequence"]["path"])
-    sequence = open_from_options(str(path), **options)
-    cfg = load_config(config=folder / "config.yaml")
-    backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
+    lock = RunLock(folder)
     try:
-        recon = Reconstruction.restore(checkpoint)
-    except Exception as e:  # noqa: BLE001 - torch.load and unpickling raise many types for a damaged file
-        raise UserError(f"unreadable checkpoint ({type(e).__name__}: {e})", path=checkpoint) from None
-    if recon.next_frame > len(sequence):
-        raise UserError(f"the checkpoint is at frame {recon.next_frame} but the sequence has only "
-                        f"{len(sequence)} frames", path=path)
+        checkpoint = folder / CHECKPOINT
+        options = dict(record["sequence"]["options"])
+        if options.get("intrinsics") is not None:
+            options["intrinsics"] = tuple(options["intrinsics"])
+        path = seq or Path(record["sequence"]["path"])
+        sequence = open_from_options(str(path), **options)
+        recorded = record["sequence"].get("fingerprint")
+        if recorded is not None and sequence.fingerprint() != recorded:
+            raise UserError(f"these are not the frames the run in {folder} read (their names, timestamps or "
+                            f"count differ from its {RECORD}): resume it with its own sequence", path=path)
+        cfg = load_config(config=folder / "config.yaml")
+        backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
+        if not checkpoint.is_file():  # killed before its first checkpoint: the run starts over in place
+            notice(f"no checkpoint in {folder} yet: starting its run over")
+            recon = Reconstruction(cfg, ground_truth=record.get("poses") == "gt")
+            recon.owner = {"run_id": record.get("run_id")}
+        else:
+            try:
+                recon = Reconstruction.restore(checkpoint)
+            except UserError:
+                raise
+            except Exception as e:  # noqa: BLE001 - torch.load and unpickling raise many types for a damaged file
+                raise UserError(f"unreadable checkpoint ({type(e).__name__}: {e})", path=checkpoint) from None
+            if recon.owner.get("run_id") != record.get("run_id"):
+                raise UserError(f"this checkpoint belongs to another run than the {RECORD} beside it (run "
+                                f"{recon.owner.get('run_id')}, not {record.get('run_id')}): it cannot be "
+                                "resumed here", path=checkpoint)
+        if recon.next_frame > len(sequence):
+            raise UserError(f"the checkpoint is at frame {recon.next_frame} but the sequence has only "
+                            f"{len(sequence)} frames", path=path)
+        changed = changed_keys(recon.cfg, cfg)
+        if changed:
+            raise UserError(f"differs from the config the run started with ({', '.join(changed)}); a run "
+                            "continues with its own config: undo the edit, or start a new run",
+                            path=folder / "config.yaml")
+        if seq is not None:
+            relocate_sequence(folder, record, seq)  # eval finds the frames where they are now
+    except BaseException:
+        lock.release()
+        raise
     notice(f"resuming {folder} at frame {recon.next_frame} of {len(sequence)}")
-    return _Run(folder, sequence, path, cfg, record.get("poses", "tracked"), recon, backend)
+    return _Run(folder, sequence, path, cfg, record.get("poses", "tracked"), recon, backend, lock)
+
+
+class _Stop:
+    """The signal (SIGINT or SIGTERM) that asked the run to stop, None until one did."""
+
+    signal: int | None = None
+
+    def __call__(self) -> bool:
+        return self.signal is not None
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @contextlib.contextmanager
-def _stop_on_interrupt():
-    """While active, the first Ctrl-C asks the run to stop after the current frame; a second aborts."""
-    requested: list[bool] = []
+def _stop_on_signals():
+    """While active, the first Ctrl-C or SIGTERM asks the run to stop (after the current frame, or at the
+    next step of the final mapping pass); a second aborts."""
+    stop = _Stop()
 
     def handler(signum, frame):
-        if requested:
+        if stop.signal is not None:
             raise KeyboardInterrupt
-        requested.append(True)
-        click.echo("\ntaichi-remix: stopping after this frame (checkpoint and trajectory so far); "
-                   "Ctrl-C again aborts", err=True)
+        stop.signal = signum
+        click.echo(f"\ntaichi-remix: {signal.Signals(signum).name}: stopping after this frame or mapping step "
+                   "(checkpoint and outputs so far); again aborts", err=True)
 
     try:
-        previous = signal.signal(signal.SIGINT, handler)
-    except ValueError:  # not the main thread: leave Ctrl-C alone
-        yield lambda: False
+        previous = [signal.signal(s, handler) for s in STOP_SIGNALS]
+    except ValueError:  # not the main thread: leave the signals alone
+        yield stop
         return
     try:
-        yield lambda: bool(requested)
+        yield stop
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, h in zip(STOP_SIGNALS, previous):
+            signal.signal(s, h)
 
 
 def _ground_truth(sequence: Sequence) -> tuple[Any, Any] | None:
@@ -213,10 +283,12 @@ def _ground_truth(sequence: Sequence) -> tuple[Any, Any] | None:
     return (np.array([t for t, _ in gt]), np.array([T for _, T in gt])) if gt else None
 
 
-def _stream(run: _Run) -> bool:
-    """Feed the frames from ``recon.next_frame`` on through the reconstruction; False when interrupted."""
+def _stream(run: _Run, should_stop: _Stop) -> bool:
+    """Feed the frames from ``recon.next_frame`` on through the reconstruction; False when ``should_stop``
+    stopped it before the last frame."""
     from tqdm import tqdm
 
+    from taichi_remix.errors import messages_through
     from taichi_remix.eval.ate import ate
 
     recon, sequence = run.recon, run.sequence
@@ -224,7 +296,8 @@ def _stream(run: _Run) -> bool:
     status: dict[str, str] = {}
     first = recon.next_frame
     with tqdm(total=len(sequence), initial=first, unit="frame", desc="fuse", file=sys.stderr, leave=False,
-              mininterval=0) as bar, _stop_on_interrupt() as should_stop:  # every frame: a frame is slow
+              mininterval=0) as bar, messages_through(lambda line: tqdm.write(line, file=sys.stderr)):
+        # the bar redraws every frame (a frame is slow); warnings print above it
         def progress(report):
             bar.update(1)
             n = recon.next_frame
@@ -258,9 +331,29 @@ def _stream(run: _Run) -> bool:
             status["backend"] = f"waiting for {activity}" if activity is not None else ""
             bar.set_postfix_str(", ".join(v for v in status.values() if v))
 
-        frames = (sequence[i] for i in range(first, len(sequence)))
+        frames = _readable_frames(sequence, first, run.cfg.system.max_unreadable_frames)
         return recon.run(frames, progress, checkpoint=run.folder / CHECKPOINT, should_stop=should_stop,
                          on_backend=on_backend)
+
+
+def _readable_frames(sequence: Sequence, first: int, limit: int) -> Iterator[Frame]:
+    """The frames from ``first`` on; one whose images cannot be read is replaced by a blank frame (a frame
+    without depth) with a warning, and more than ``limit`` of them in a row raise the reader's error."""
+    from taichi_remix.errors import UnreadableFrame, warn
+
+    in_a_row = 0
+    for i in range(first, len(sequence)):
+        try:
+            frame = sequence[i]
+            in_a_row = 0
+        except UnreadableFrame as e:
+            in_a_row += 1
+            if in_a_row > limit:
+                raise
+            warn(f"{e}: frame {i} skipped (fused as a frame without depth; {limit - in_a_row + 1} more in a "
+                 "row stop the run, system.max_unreadable_frames)")
+            frame = sequence.blank(i)
+        yield frame
 
 
 def _write_trajectories(run: _Run) -> None:
@@ -276,11 +369,25 @@ def _write_trajectories(run: _Run) -> None:
         write_text_atomic(run.folder / "tracking.csv", recon.frontend.tracking_csv())
 
 
-def _write_partial(run: _Run) -> None:
+def _write_partial(run: _Run, failed: bool = False) -> None:
+    """The trajectory of the frames done and, after a failure (a stop wrote one already), a checkpoint."""
+    from taichi_remix.errors import notice
+
     _write_trajectories(run)
-    click.echo(f"taichi-remix: interrupted after {run.recon.next_frame} of {len(run.sequence)} frames; wrote "
-               f"traj.txt, traj_frontend.txt and {CHECKPOINT}; continue with: taichi-remix fuse --resume "
-               f"{run.folder}", err=True)
+    done = f"{run.recon.next_frame} of {len(run.sequence)} frames"
+    if failed:
+        wrote = "traj.txt, traj_frontend.txt"
+        try:
+            if run.recon.next_frame:
+                run.recon.checkpoint(run.folder / CHECKPOINT)
+                wrote += f" and {CHECKPOINT}"
+        except UserError:  # the failure itself was the checkpoint's: the previous one stays
+            pass
+        notice(f"stopped after {done}; wrote {wrote}; once the problem is fixed continue with: "
+               f"taichi-remix fuse --resume {run.folder}")
+        return
+    click.echo(f"taichi-remix: interrupted after {done}; wrote traj.txt, traj_frontend.txt and {CHECKPOINT}; "
+               f"continue with: taichi-remix fuse --resume {run.folder}", err=True)
 
 
 def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:

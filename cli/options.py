@@ -23,7 +23,8 @@ def _parse_intrinsics(ctx: click.Context, param: click.Parameter, value: str | N
 
 
 def sequence_options(f: Callable[..., Any]) -> Callable[..., Any]:
-    """--dataset, --intrinsics, --depth-scale, --start, --stride, --max-frames, --tolerance."""
+    """--dataset, --intrinsics, --depth-scale, --start, --stride, --max-frames, --tolerance,
+    --sort-timestamps."""
     options = [
         click.option("--dataset", type=click.Choice(LAYOUT_CHOICES), default=None,
                      help="Layout of SEQ (default: detected from its files)."),
@@ -40,6 +41,9 @@ def sequence_options(f: Callable[..., Any]) -> Callable[..., Any]:
                      help="Use at most this many frames."),
         click.option("--tolerance", type=click.FloatRange(min=0), default=0.02, show_default=True,
                      help="Max time difference in seconds when associating TUM colour, depth and poses."),
+        click.option("--sort-timestamps", is_flag=True,
+                     help="Sort TUM list files whose timestamps go backwards (default: keep the file's "
+                          "order, the recording's)."),
     ]
     for option in reversed(options):
         f = option(f)
@@ -47,14 +51,15 @@ def sequence_options(f: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def open_from_options(path: str, dataset: str | None, intrinsics, depth_scale: float | None, start: int,
-                      stride: int, max_frames: int | None, tolerance: float):
+                      stride: int, max_frames: int | None, tolerance: float, sort_timestamps: bool):
     """Open a sequence with the values of :func:`sequence_options` and check its first frames
     (:func:`~taichi_remix.io.preflight.preflight`), so that bad files fail before any work starts."""
     from taichi_remix.io.preflight import preflight
     from taichi_remix.io.sequence import open_sequence
 
     sequence = open_sequence(path, dataset=dataset, intrinsics=intrinsics, depth_scale=depth_scale,
-                             start=start, stride=stride, max_frames=max_frames, tolerance=tolerance)
+                             start=start, stride=stride, max_frames=max_frames, tolerance=tolerance,
+                             sort_timestamps=sort_timestamps)
     preflight(sequence)
     return sequence
 

@@ -51,9 +51,10 @@ def build_sequence(seq: Path, rebuild: bool, write: Callable[[Path], None]) -> N
 
 
 def fuse_and_evaluate(seq: Path, run: Path, started: float) -> None:
-    """``taichi-remix fuse SEQ --out RUN --preset lite``, then ``taichi-remix eval RUN`` (which prints the
+    """``taichi-remix fuse SEQ --out RUN --preset lite --force`` (a rerun replaces the run), then
+    ``taichi-remix eval RUN`` (which prints the
     metrics it writes to RUN/metrics.json), then the list of files in RUN."""
-    taichi_remix("fuse", seq, "--out", run, "--preset", "lite", "--no-eval")
+    taichi_remix("fuse", seq, "--out", run, "--preset", "lite", "--no-eval", "--force")
     taichi_remix("eval", run)
     print(f"\n{run} holds:")
     for path in sorted(p for p in run.rglob("*") if p.is_file()):

@@ -93,6 +93,10 @@ class TrackingConfig:
 class SensorConfig:
     """What the depth sensor can measure: readings beyond its range are treated as missing."""
 
+    min_depth: float = 0.1
+    """Depth readings nearer than this (metres) are dropped before tracking, fusion and mapping (0 = keep
+    all): no depth sensor measures below about 0.1 m (Kinect v1 0.4 m, RealSense D435 0.1-0.3 m), so
+    such readings are specks on the lens or a hand in front of it."""
     max_depth: float = 10.0
     """Depth readings beyond this (metres) are dropped before tracking, fusion and mapping (0 = keep all).
     Structured-light and stereo noise grows with the square of the depth, and outliers at tens of metres
@@ -251,6 +255,12 @@ class SystemConfig:
     """The tracker never runs more than this many frames ahead of the mapper."""
     checkpoint_every: int = 50
     """Write a resumable checkpoint every this many keyframes."""
+    checkpoint_seconds: float = 120.0
+    """Also write one once this many seconds passed since the last (0 = only by keyframes): a killed run
+    loses at most about this much work."""
+    max_unreadable_frames: int = 10
+    """Frames in a row whose images cannot be read that are skipped (each as a frame without depth, with
+    a warning) before the run stops (with a checkpoint); 0 stops at the first."""
 
 
 @dataclass

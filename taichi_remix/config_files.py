@@ -17,6 +17,7 @@ from typing import Any, Literal
 import yaml
 
 from .config import Config, field_docs
+from .config_checks import check_config
 from .errors import UserError
 from .io.atomic import write_text_atomic
 
@@ -68,6 +69,11 @@ def _coerce(value: Any, tp: Any) -> Any:
             raise TypeError
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                raise TypeError from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise TypeError
         return float(value)
@@ -78,7 +84,7 @@ def _coerce(value: Any, tp: Any) -> Any:
     raise TypeError
 
 
-def _apply(cfg: Config, section: str, key: str, value: Any, source: str) -> None:
+def _apply(cfg: Config, section: str, key: str, value: Any, source: str, sources: dict[str, str]) -> None:
     sections = _sections()
     if section not in sections:
         raise UserError(f"unknown config section '{section}' ({source}); sections: {', '.join(sections)}")
@@ -89,12 +95,13 @@ def _apply(cfg: Config, section: str, key: str, value: Any, source: str) -> None
                         f"{', '.join(hints)}")
     try:
         setattr(sub, key, _coerce(value, hints[key]))
+        sources[f"{section}.{key}"] = source
     except TypeError:
         raise UserError(f"config key '{section}.{key}' expects {_type_name(hints[key])}, got "
                         f"{type(value).__name__} {value!r} ({source})") from None
 
 
-def _apply_mapping(cfg: Config, data: Any, source: str) -> None:
+def _apply_mapping(cfg: Config, data: Any, source: str, sources: dict[str, str]) -> None:
     if not isinstance(data, dict):
         raise UserError(f"a config file must map sections to keys, got {type(data).__name__}", path=source)
     for section, values in data.items():
@@ -103,7 +110,7 @@ def _apply_mapping(cfg: Config, data: Any, source: str) -> None:
         if not isinstance(values, dict):
             raise UserError(f"section '{section}' must map keys to values, got {values!r}", path=source)
         for key, value in values.items():
-            _apply(cfg, str(section), str(key), value, source)
+            _apply(cfg, str(section), str(key), value, source, sources)
 
 
 def resolve_config_path(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
@@ -142,7 +149,7 @@ def available_configs() -> list[str]:
 
 def _load_yaml(path: Path) -> dict:
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = yaml.safe_load(path.read_text(encoding="utf-8-sig"))
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"line {mark.line + 1}: " if mark else ""
@@ -184,7 +191,8 @@ def load_config(preset: str | None = None, config: str | Path | None = None,
         overrides: ``section.key=value`` strings; values are parsed as YAML (``20``, ``0.5``, ``[8, 8, 6]``).
 
     Raises:
-        UserError: an unknown preset, file, section or key, or a value of the wrong type (one line).
+        UserError: an unknown preset, file, section or key, a value of the wrong type, or one outside its
+            range (:mod:`.config_checks`; one line).
     """
     if preset is not None and preset not in PRESETS:
         raise UserError(f"unknown preset '{preset}' (choose {' or '.join(PRESETS)})")
@@ -192,9 +200,9 @@ def load_config(preset: str | None = None, config: str | Path | None = None,
     if preset is not None or not chain or not _is_preset(chain[0][0]):
         base = _chain(resolve_config_path(preset or "full"))
         chain = base + [(p, d) for p, d in chain if not _is_preset(p)]
-    cfg = Config()
+    cfg, sources = Config(), {}
     for path, data in chain:
-        _apply_mapping(cfg, data, str(path))
+        _apply_mapping(cfg, data, str(path), sources)
     for item in overrides:
         key, sep, raw = item.partition("=")
         section, dot, name = key.strip().partition(".")
@@ -204,8 +212,15 @@ def load_config(preset: str | None = None, config: str | Path | None = None,
             value = yaml.safe_load(raw)
         except yaml.YAMLError:
             raise UserError(f"--set {key}: value '{raw}' is not valid YAML") from None
-        _apply(cfg, section, name, value, f"--set {item}")
+        _apply(cfg, section, name, value, f"--set {item}", sources)
+    check_config(cfg, sources)
     return cfg
+
+
+def changed_keys(a: Config, b: Config) -> list[str]:
+    """The ``section.key`` names whose values differ between two configs."""
+    da, db = config_to_dict(a), config_to_dict(b)
+    return [f"{s}.{k}" for s in da for k in da[s] if da[s][k] != db[s][k]]
 
 
 def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
+from collections.abc import Callable, Iterator
 from os import PathLike
 
 
@@ -18,11 +20,33 @@ class UserError(Exception):
         super().__init__(f"{self.path}: {message}" if self.path else message)
 
 
+class UnreadableFrame(UserError):
+    """A frame whose images cannot be read, or do not fit the sequence (a run can skip it)."""
+
+
+def _print(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+_write: list[Callable[[str], None]] = [_print]
+
+
+@contextlib.contextmanager
+def messages_through(write: Callable[[str], None]) -> Iterator[None]:
+    """Send warnings and notices through ``write`` while active (a progress bar's writer, which moves the
+    bar below the line instead of appending the line to the bar)."""
+    _write.append(write)
+    try:
+        yield
+    finally:
+        _write.remove(write)
+
+
 def warn(message: str) -> None:
     """Print a one-line warning on stderr (a documented recovery, not an error)."""
-    print(f"warning: {message}", file=sys.stderr, flush=True)
+    _write[-1](f"warning: {message}")
 
 
 def notice(message: str) -> None:
     """Print a one-line notice on stderr (information the user should see once)."""
-    print(f"notice: {message}", file=sys.stderr, flush=True)
+    _write[-1](f"notice: {message}")

@@ -15,6 +15,10 @@ import numpy as np
 _EPS = 1e-12
 
 
+FOCAL_RANGE = (0.05, 100.0)
+"""Focal lengths accepted, in image sizes along their axis: fields of view from 170 to 0.6 degrees."""
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole intrinsics of an image of ``width`` x ``height`` pixels (pixel centres at integers)."""
@@ -35,6 +39,10 @@ class Intrinsics:
             return f"image size must be positive, got {self.width}x{self.height}"
         if self.fx <= 0 or self.fy <= 0:
             return f"focal lengths must be positive, got fx={self.fx:g} fy={self.fy:g}"
+        for name, f, size in (("fx", self.fx, self.width), ("fy", self.fy, self.height)):
+            if not FOCAL_RANGE[0] * size <= f <= FOCAL_RANGE[1] * size:
+                return (f"focal length {name}={f:g} is not {FOCAL_RANGE[0]:g}-{FOCAL_RANGE[1]:g} times the image's "
+                        f"{size} px (a field of view of 170 to 0.6 degrees)")
         if not (0 <= self.cx < self.width and 0 <= self.cy < self.height):
             return (f"principal point ({self.cx:g}, {self.cy:g}) lies outside the "
                     f"{self.width}x{self.height} image")

@@ -61,6 +61,9 @@ class ExplicitPipeline:
     coarse_correction: np.ndarray = field(default_factory=lambda: np.eye(4))
     """Left-multiplied onto a keyframe's pose when it is fused into the coarse grid (BA's latest
     correction, set by the backend; the fine and moving volumes keep the frontend pose)."""
+    out_of_range: dict[int, int] = field(default_factory=dict)
+    """Depth readings outside the sensor's range (``sensor.min_depth``/``max_depth``) dropped, by frame
+    index (frames that had any)."""
 
     @classmethod
     def from_config(cls, cfg: Config, ground_truth: bool = False, fine: bool = True) -> "ExplicitPipeline":
@@ -76,10 +79,18 @@ class ExplicitPipeline:
             return last @ invert(self.good_poses[0]) @ last
         return last
 
+    def in_range(self, frame: Frame) -> Frame:
+        """``frame`` without the depth readings outside the sensor's range, counted in :attr:`out_of_range`
+        (a frame already cut passes unchanged)."""
+        frame, dropped = frame.within_range(self.cfg.sensor.min_depth, self.cfg.sensor.max_depth)
+        if dropped:
+            self.out_of_range[frame.index] = dropped
+        return frame
+
     def process(self, frame: Frame) -> TrackedFrame:
         """Track ``frame`` (the first one is placed at its ground truth or the identity) and fuse it."""
         t0 = time.perf_counter()
-        frame = frame.within_range(self.cfg.sensor.max_depth)
+        frame = self.in_range(frame)
         if self.ground_truth:
             return self._fuse_at_ground_truth(frame)
         if self.moving is None:  # no map yet: the first frame with depth starts it
@@ -168,7 +179,7 @@ class ExplicitPipeline:
 
     def tracking_csv(self) -> str:
         """Per-frame tracking health as CSV text."""
-        rows = ["frame,timestamp,fitness,valid_points,ok,track_ms,search_size,iterations"]
+        rows = ["frame,timestamp,fitness,valid_points,ok,track_ms,search_size,iterations,out_of_range"]
         rows += [f"{f.index},{f.timestamp:.6f},{f.fitness:.5f},{f.valid_points},{int(f.ok)},{f.track_ms:.2f},"
-                 f"{f.search_size:.5f},{f.iterations}" for f in self.frames]
+                 f"{f.search_size:.5f},{f.iterations},{self.out_of_range.get(f.index, 0)}" for f in self.frames]
         return "\n".join(rows) + "\n"

@@ -7,8 +7,17 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
+import math
 import resource
+import shutil
+import uuid
+from collections.abc import Callable, Iterable
 from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # Windows
+    fcntl = None
 from typing import TYPE_CHECKING, Any
 
 from .errors import UserError
@@ -20,14 +29,51 @@ if TYPE_CHECKING:
     from .slam import Reconstruction
 
 RECORD = "run.json"
+LOCK = "run.lock"
+CHECKPOINT = Path("checkpoint") / "state.pt"
+"""The whole state of an interrupted run (:meth:`~taichi_remix.slam.Reconstruction.checkpoint`)."""
 GT_MESH = "gt_mesh.ply"  # a sequence's ground-truth surface, when it ships one (synthetic, Replica-like)
 
 
-def make_run_dir(out: Path | None, runs_root: Path = Path("runs")) -> Path:
-    """Create the run folder: ``out``, or a new timestamped folder under ``runs_root``.
+class RunLock:
+    """An exclusive lock on a run folder (``run.lock``, an advisory ``flock`` the kernel drops with the
+    process), so that two processes never write one folder."""
+
+    def __init__(self, folder: Path):
+        self.path = folder / LOCK
+        try:
+            self._file = open(self.path, "a")  # noqa: SIM115 - held for the run's lifetime
+        except OSError as e:
+            raise UserError(f"cannot write in the run folder ({e.strerror})", path=folder) from None
+        if fcntl is None:  # no flock (Windows): the folder checks alone
+            return
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._file.close()
+            raise UserError("another taichi-remix process is writing this run folder", path=folder) from None
+
+    def release(self) -> None:
+        """Remove the lock file and let go of the lock."""
+        if not self._file.closed:
+            self.path.unlink(missing_ok=True)
+            self._file.close()
+
+
+def make_run_dir(out: Path | None, runs_root: Path = Path("runs"), *, force: bool = False,
+                 inputs: Iterable[Path] = ()) -> tuple[Path, RunLock]:
+    """Create and lock the folder of a new run: ``out``, or a new timestamped folder under ``runs_root``.
+
+    A folder belongs to one run: ``out`` must be new or empty; ``force`` empties a previous run's folder
+    (one with run.json) first, and nothing else.
+
+    Args:
+        inputs: the sequence's folders; ``out`` may not be one of them (its files would overwrite the
+            sequence's own, e.g. a Replica scene's traj.txt).
 
     Raises:
-        UserError: ``out`` is a file or cannot be created.
+        UserError: ``out`` is a file, one of ``inputs``, not empty (without ``force``), not a run folder
+            (with ``force``), written by another process, or cannot be created.
     """
     if out is None:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -38,18 +84,45 @@ def make_run_dir(out: Path | None, runs_root: Path = Path("runs")) -> Path:
             out = runs_root / f"{stamp}-{n}"
     if out.exists() and not out.is_dir():
         raise UserError("output path exists and is not a folder", path=out)
+    if any(out.resolve() == Path(folder).resolve() for folder in inputs):
+        raise UserError("the output folder is the sequence's own folder, whose files the run's would "
+                        "overwrite; choose another --out", path=out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot create the output folder ({e.strerror})", path=out) from None
-    return out
+    lock = RunLock(out)
+    present = [p for p in out.iterdir() if p.name != LOCK]
+    if present and not force:
+        lock.release()
+        resume = f"continue it with fuse --resume {out}, or " if (out / CHECKPOINT).is_file() else ""
+        raise UserError(f"the output folder is not empty; {resume}pass --force to replace the run in it, or "
+                        "choose another --out", path=out)
+    if present and not (out / RECORD).is_file():
+        lock.release()
+        raise UserError(f"the output folder holds files but no {RECORD}: --force replaces only a run folder; "
+                        "choose another --out", path=out)
+    for p in present:
+        shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    return out, lock
 
 
-def write_record(run: Path, sequence_path: Path, sequence_options: dict[str, Any], **settings: Any) -> None:
-    """Write ``run.json``: the sequence (absolute path and reader options) and the run's settings."""
-    record = {"started": datetime.datetime.now().isoformat(timespec="seconds"),
-              "sequence": {"path": str(Path(sequence_path).resolve()), "options": sequence_options},
+def write_record(run: Path, sequence_path: Path, sequence_options: dict[str, Any], fingerprint: str,
+                 **settings: Any) -> str:
+    """Write ``run.json``: a new run id, the sequence (absolute path, reader options and
+    :meth:`~taichi_remix.io.frame.Sequence.fingerprint`) and the run's settings; returns the run id."""
+    run_id = uuid.uuid4().hex
+    record = {"run_id": run_id, "started": datetime.datetime.now().isoformat(timespec="seconds"),
+              "sequence": {"path": str(Path(sequence_path).resolve()), "options": sequence_options,
+                           "fingerprint": fingerprint},
               **settings}
+    write_text_atomic(run / RECORD, json.dumps(record, indent=2, default=list) + "\n")
+    return run_id
+
+
+def relocate_sequence(run: Path, record: dict[str, Any], sequence_path: Path) -> None:
+    """Point ``run.json`` (``record``, as read) at where the run's sequence lives now."""
+    record["sequence"]["path"] = str(Path(sequence_path).resolve())
     write_text_atomic(run / RECORD, json.dumps(record, indent=2, default=list) + "\n")
 
 
@@ -63,15 +136,56 @@ def read_record(run: Path) -> dict[str, Any]:
         raise UserError("run folder not found", path=run)
     path = run / RECORD
     try:
-        record = json.loads(path.read_text())
+        record = json.loads(path.read_text(encoding="utf-8-sig"))
     except FileNotFoundError:
         raise UserError(f"no {RECORD}: not a run folder written by taichi-remix fuse", path=run) from None
     except (OSError, ValueError) as e:
         raise UserError(f"unreadable run record ({e})", path=path) from None
     sequence = record.get("sequence") if isinstance(record, dict) else None
-    if not isinstance(sequence, dict) or not isinstance(sequence.get("options"), dict) or "path" not in sequence:
+    if not isinstance(sequence, dict) or not isinstance(sequence.get("options"), dict) \
+            or not isinstance(sequence.get("path"), str):
         raise UserError("run record lacks the sequence's path and options", path=path)
+    for key, value in (("run_id", record.get("run_id")), ("sequence fingerprint", sequence.get("fingerprint"))):
+        if value is not None and not isinstance(value, str):
+            raise UserError(f"run record's {key} must be text, got {value!r}", path=path)
+    sequence["options"] = _checked_options(sequence["options"], path)
     return record
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _whole(lo: int) -> Callable[[Any], bool]:
+    return lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo
+
+
+SEQUENCE_OPTIONS: dict[str, tuple[Any, Callable[[Any], bool], str]] = {
+    "dataset": (None, lambda v: v is None or isinstance(v, str), "a layout name or null"),
+    "intrinsics": (None, lambda v: v is None or (isinstance(v, list) and len(v) == 4 and all(map(_number, v))),
+                   "4 numbers or null"),
+    "depth_scale": (None, lambda v: v is None or (_number(v) and v > 0), "a positive number or null"),
+    "start": (0, _whole(0), "a whole number >= 0"),
+    "stride": (1, _whole(1), "a whole number >= 1"),
+    "max_frames": (None, lambda v: v is None or _whole(1)(v), "a whole number >= 1 or null"),
+    "tolerance": (0.02, lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "sort_timestamps": (False, lambda v: isinstance(v, bool), "true or false"),
+}
+"""The reader options a run records: (default when absent, check, what the check wants)."""
+
+
+def _checked_options(options: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The recorded reader options, checked, with defaults for the absent ones (one-line errors)."""
+    unknown = sorted(set(options) - set(SEQUENCE_OPTIONS))
+    if unknown:
+        raise UserError(f"unknown sequence option(s) {', '.join(map(repr, unknown))} in the run record", path=path)
+    out = {}
+    for key, (default, ok, wanted) in SEQUENCE_OPTIONS.items():
+        value = options.get(key, default)
+        if not ok(value):
+            raise UserError(f"sequence option {key!r} must be {wanted}, got {value!r}", path=path)
+        out[key] = value
+    return out
 
 
 def ground_truth_mesh(sequence_path: Path, given: Path | None) -> Path | None:
@@ -116,4 +230,6 @@ def run_info(cfg: Config, recon: Reconstruction, wall_s: float, backend: Backend
             "mapping_fps": n / busy if busy > 0 else None, "tracking_s": recon.frontend_s, "mapping_s": busy,
             "threaded": recon.threaded, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "arch": backend.arch, "threads": backend.threads, "config_hash": config_hash(cfg),
-            "flagged_frames": {"count": len(flagged), "ranges": frame_ranges(flagged)}}
+            "flagged_frames": {"count": len(flagged), "ranges": frame_ranges(flagged)},
+            "depth_out_of_range": {"readings": sum(recon.frontend.out_of_range.values()),
+                                   "frames": len(recon.frontend.out_of_range)}}

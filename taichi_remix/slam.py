@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import os
 import queue
+import shutil
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -35,11 +36,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from . import __version__
 from .backend import TAICHI_LOCK
 from .config import Config
+from .errors import UserError
 from .io.atomic import atomic_path
 from .io.frame import Frame
 from .pipeline import ExplicitPipeline, TrackedFrame
+from .profiling import section
 
 if TYPE_CHECKING:
     from .mapping.online import Activity
@@ -87,10 +91,13 @@ class Reconstruction:
         self._finished = False
         self.on_backend: Callable[[Activity | None], None] | None = None
         """The ``on_backend`` of the :meth:`run` in progress."""
+        self.owner: dict[str, str] = {}
+        """What the run folder writing this reconstruction recorded about it (its run id, the sequence's
+        fingerprint), saved in every checkpoint with the package version: a resume checks them."""
 
     def process(self, frame: Frame) -> Progress:
         """Track (or place) and fuse one frame, then hand it to the backend."""
-        frame = frame.within_range(self.cfg.sensor.max_depth)
+        frame = self.frontend.in_range(frame)  # the backend maps what the frontend fuses
         if self._t0 is None:
             self._t0 = time.perf_counter()
         t0 = time.perf_counter()
@@ -117,9 +124,11 @@ class Reconstruction:
 
         Args:
             checkpoint: write :meth:`checkpoint` there every ``system.checkpoint_every`` keyframes
-                (``checkpoint_every * mapping.keyframe_every`` frames), and when stopped early.
+                (``checkpoint_every * mapping.keyframe_every`` frames) or ``system.checkpoint_seconds``,
+                whichever comes first, and when stopped early.
             should_stop: asked after each frame; True stops the run there (after a checkpoint), without
-                the final mapping pass.
+                the final mapping pass; asked again before each final-pass step, True ends that pass
+                there (:attr:`~taichi_remix.mapping.online.OnlineMap.final_steps_done` says how far it got).
             on_backend: told what the backend is doing (:attr:`OnlineMap.activity`) every
                 :data:`WAIT_REPORT_S` while the frontend waits for it, and before each final-pass step.
 
@@ -128,6 +137,8 @@ class Reconstruction:
             without the final mapping pass and the error propagates.
         """
         every = self.cfg.system.checkpoint_every * self.cfg.mapping.keyframe_every if checkpoint else 0
+        seconds = self.cfg.system.checkpoint_seconds if checkpoint else 0.0
+        last = time.perf_counter()
         self.on_backend = on_backend
         try:
             for frame in frames:
@@ -139,14 +150,16 @@ class Reconstruction:
                         self.checkpoint(checkpoint)
                     self.stop()
                     return False
-                if every > 0 and self.next_frame % every == 0:
+                if (every > 0 and self.next_frame % every == 0) or \
+                        (seconds > 0 and time.perf_counter() - last >= seconds):
                     self.checkpoint(checkpoint)
+                    last = time.perf_counter()
         except BaseException:
             self.stop()
             raise
         finally:
             self.on_backend = None
-        self.finish(on_backend)
+        self.finish(on_backend, should_stop)
         return True
 
     @property
@@ -155,25 +168,48 @@ class Reconstruction:
         return len(self.frontend.frames)
 
     def checkpoint(self, path: str | os.PathLike) -> Path:
-        """Write the whole run state to ``path`` atomically (after the worker has caught up)."""
+        """Write the whole run state to ``path`` atomically (after the worker has caught up).
+
+        Raises:
+            UserError: less free space than the previous checkpoint took (checked first), or the write
+                failed (one line; the previous checkpoint stays).
+        """
         if self._worker is not None:
             self._worker.drain(self.on_backend)
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        with TAICHI_LOCK, atomic_path(path) as tmp:
-            torch.save({"version": CHECKPOINT_VERSION, "reconstruction": self}, tmp)
-        return Path(path)
+        with section("checkpoint"):
+            return self._save(Path(path))
+
+    def _save(self, path: Path) -> Path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        previous = path.stat().st_size if path.is_file() else 0
+        free = shutil.disk_usage(path.parent).free
+        if free < CHECKPOINT_SPACE_MARGIN * previous:
+            raise UserError(f"{free / 2**20:.0f} MiB free, the last checkpoint took {previous / 2**20:.0f} MiB: "
+                            "no room for the next one (the last one is kept)", path=path)
+        try:
+            with TAICHI_LOCK, atomic_path(path) as tmp:
+                torch.save({"version": CHECKPOINT_VERSION, "package": __version__, "reconstruction": self}, tmp)
+        except RuntimeError as e:  # torch.save reports a failed write (a full disk) as RuntimeError
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise UserError(f"could not write the checkpoint ({first}); the previous one is kept",
+                            path=path) from None
+        return path
 
     @classmethod
     def restore(cls, path: str | os.PathLike) -> "Reconstruction":
         """The run saved by :meth:`checkpoint` (Taichi must be initialised; the volumes are rebuilt).
 
         Raises:
-            ValueError: not a checkpoint of this version.
+            UserError: written by another version of taichi-remix.
+            ValueError: not a taichi-remix checkpoint of this format.
         """
         with TAICHI_LOCK:
             state = torch.load(path, weights_only=False)
         if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"not a taichi-remix checkpoint of version {CHECKPOINT_VERSION}")
+        if state.get("package") != __version__:
+            raise UserError(f"written by taichi-remix {state.get('package')}, this is {__version__}: a run "
+                            "continues with the version that started it", path=path)
         return state["reconstruction"]
 
     def __getstate__(self) -> dict:
@@ -197,16 +233,17 @@ class Reconstruction:
             with contextlib.suppress(BaseException):
                 worker.close()
 
-    def finish(self, on_backend: Callable[[Activity | None], None] | None = None) -> None:
+    def finish(self, on_backend: Callable[[Activity | None], None] | None = None,
+               should_stop: Callable[[], bool] | None = None) -> None:
         """Wait for the backend to take in every submitted frame (re-raising a worker failure), then run
         its final mapping steps (:meth:`~taichi_remix.mapping.online.OnlineMap.finish`); ``on_backend``
-        as in :meth:`run`."""
+        and ``should_stop`` as in :meth:`run`."""
         if self._worker is not None:
             worker, self._worker = self._worker, None
             worker.close(on_backend)
         if self.backend is not None and not self._finished:
             self._finished = True
-            self.backend.finish(on_backend)
+            self.backend.finish(on_backend, should_stop)
         if self._t0 is not None:
             self.wall_s = time.perf_counter() - self._t0
 
@@ -239,7 +276,9 @@ class Reconstruction:
         return float(np.clip((self.frontend_s + self.backend.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 3
+CHECKPOINT_VERSION = 4
+CHECKPOINT_SPACE_MARGIN = 1.2
+"""A checkpoint is written only with this many times the previous one's size free on its disk."""
 
 WAIT_REPORT_S = 0.5
 """Seconds between reports of what the backend does while the frontend waits for it."""

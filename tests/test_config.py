@@ -108,3 +108,67 @@ def test_packaged_configs_all_resolve():
     assert {"full", "lite", "replica", "tum", "scannet", "3dmatch", "building", "synthetic", "synthetic_exact"} <= set(names)
     for name in names:
         assert format_config(load_config(config=name))
+
+
+def test_numbers_yaml_reads_as_strings_are_floats(tmp_path):
+    assert load_config(overrides=["mapping.lr=1e-3"]).mapping.lr == 1e-3  # YAML 1.1: '1e-3' is a string
+    path = tmp_path / "mine.yaml"
+    path.write_text("mapping:\n  lr: 5e-4\n  betas: [9e-1, 0.99]\n")
+    cfg = load_config(config=path)
+    assert cfg.mapping.lr == 5e-4 and cfg.mapping.betas == (0.9, 0.99)
+
+
+@pytest.mark.parametrize("override, words", [
+    ("moving_volume.voxel_size=0", "'moving_volume.voxel_size' = 0.0 is outside [0.001, 1]"),
+    ("moving_volume.voxel_size=.inf", "= inf is outside [0.001, 1]"),
+    ("coarse.trunc=-0.2", "'coarse.trunc' = -0.2 is outside (0, 100]"),
+    ("mapping.keyframe_pixel_fraction=1.5", "outside (0, 1]"),
+    ("mapping.betas=[0.9, 1.0]", "'mapping.betas' = (0.9, 1.0) is outside"),
+    ("moving_volume.size=[8, 8, 0]", "'moving_volume.size' = (8.0, 8.0, 0.0) is outside (0, 1000]"),
+    ("system.seed=-1", "'system.seed' = -1 is outside [0, 4.29497e+09]"),
+    ("mapping.far=0.05", "'mapping.near' = 0.1 is not below mapping.far = 0.05"),
+    ("moving_volume.size=[30, 8, 6]", "3000 voxels along the 30 m window"),
+])
+def test_values_outside_their_range_are_one_line_errors_naming_the_key_and_the_range(override, words):
+    with pytest.raises(UserError) as err:
+        load_config("lite", overrides=[override])
+    message = str(err.value)
+    assert words in message and "\n" not in message and f"--set {override}" in message, message
+
+
+def test_every_numeric_key_has_a_range():
+    from taichi_remix.config_checks import RANGES
+
+    cfg = Config()
+    numeric = set()
+    for section in dataclasses.fields(Config):
+        sub = getattr(cfg, section.name)
+        hints = typing.get_type_hints(type(sub))
+        for f in dataclasses.fields(sub):
+            tp = hints[f.name]
+            if tp in (int, float) or (typing.get_origin(tp) is tuple):
+                numeric.add(f"{section.name}.{f.name}")
+    assert numeric == set(RANGES)
+
+
+def test_memory_a_config_plans_is_checked_against_the_machine():
+    from taichi_remix.config_checks import HASH_COPIES, check_memory, planned_memory
+
+    cfg = load_config("lite")
+    r = cfg.residual
+    planned = planned_memory(cfg, frames=1000, width=640, height=480)
+    assert planned["residual.hash_log2_table_size"] == HASH_COPIES * r.hash_levels * 2**r.hash_log2_table_size \
+        * r.hash_features * 4
+    keyframes = 1000 // cfg.mapping.keyframe_every
+    assert planned["mapping.keyframe_pixel_fraction"] == pytest.approx(
+        keyframes * cfg.mapping.keyframe_pixel_fraction * 640 * 480 * 36, rel=1e-6)
+    total = sum(planned.values())
+    check_memory(cfg, 1000, 640, 480, available=int(total / 0.8) + 1)  # fits
+    with pytest.raises(UserError) as err:
+        check_memory(cfg, 1000, 640, 480, available=int(total / 0.8) - 1)
+    assert "GiB this machine has" in str(err.value) and "1000 frames of 640x480" in str(err.value)
+    huge = load_config("lite", overrides=["residual.hash_log2_table_size=28", "residual.hash_features=64"])
+    with pytest.raises(UserError, match="'residual.hash_log2_table_size' = 28"):
+        check_memory(huge, 10, 64, 48, available=64 * 2**30)
+    assert "residual.hash_log2_table_size" not in planned_memory(load_config(overrides=["residual.enabled=false"]),
+                                                                 10, 64, 48)

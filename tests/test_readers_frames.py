@@ -127,6 +127,28 @@ def test_replica_bad_cam_params(tmp_path):
     assert "cam_params.json: not valid JSON" in error_of(path=root)
 
 
+@pytest.mark.parametrize("entry, words", [('"fx": NaN', "'fx' must be a finite number, got nan"),
+                                          ('"w": 1e400', "'w' must be a finite number, got inf"),
+                                          ('"w": 31.5', "'w' must be a whole number of pixels"),
+                                          ('"h": -24', "'h' must be a whole number of pixels")])
+def test_replica_non_finite_or_impossible_camera_numbers_are_one_line_errors(tmp_path, entry, words):
+    root = make_replica(tmp_path)
+    key = entry.split(":")[0]
+    rest = ", ".join(f'"{k}": {v}' for k, v in (("w", W), ("h", H), ("fx", 30), ("fy", 31), ("cx", 15.5),
+                                                 ("cy", 11.5)) if f'"{k}"' != key)
+    (root / "cam_params.json").write_text(f'{{"camera": {{{entry}, {rest}}}}}')
+    message = error_of(path=root)
+    assert "cam_params.json" in message and words in message and "\n" not in message, message
+
+
+def test_generic_intrinsic_json_with_infinite_size_is_a_one_line_error(tmp_path):
+    root = make_generic(tmp_path)
+    path = root / "intrinsic.json"
+    path.write_text(path.read_text().replace(f'"width": {W}', '"width": 1e400'))
+    message = error_of(path=root)
+    assert "intrinsic.json" in message and "'width' must be a finite number, got inf" in message
+
+
 def test_replica_real_fixture(shared_data):
     for path in (shared_data / "replica_office0_nvblox", shared_data / "replica_office0_nvblox" / "office0"):
         seq = open_sequence(path)

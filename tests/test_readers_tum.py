@@ -64,12 +64,12 @@ def test_tum_associations_in_either_column_order(tmp_path):
     assert seq[1].depth[3, 3] == pytest.approx(2.0)
 
 
-def test_tum_unsorted_and_duplicate_timestamps_are_sorted_with_a_warning(tmp_path, capsys):
+def test_tum_unsorted_and_duplicate_timestamps_are_sorted_on_request_with_a_warning(tmp_path, capsys):
     root = make_tum(tmp_path)
     lines = (root / "rgb.txt").read_text().splitlines()
     shuffled = [lines[0], lines[3], lines[1], lines[2], lines[1], lines[4]]  # header, 1.2, 1.0, 1.1, 1.0, 1.3
     (root / "rgb.txt").write_text("\n".join(shuffled) + "\n")
-    seq = open_sequence(root)
+    seq = open_sequence(root, sort_timestamps=True)  # without it the file's order is kept (test_bad_input.py)
     np.testing.assert_allclose(seq.timestamps, [1.0, 1.1, 1.2, 1.3])
     warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning")]
     assert len(warnings) == 1
@@ -83,15 +83,16 @@ def test_tum_association_is_one_to_one_and_drops_gaps_with_a_warning(tmp_path, c
     depth_lines = [line for line in (root / "depth.txt").read_text().splitlines() if "1.104" not in line]
     (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     write_rgb(root / "rgb" / "1.195000.png")
-    with open(root / "rgb.txt", "a") as f:
-        f.write("1.195000 rgb/1.195000.png\n")
+    lines = (root / "rgb.txt").read_text().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("1.2"))
+    (root / "rgb.txt").write_text("\n".join(lines[:at] + ["1.195000 rgb/1.195000.png"] + lines[at:]) + "\n")
     seq = open_sequence(root)
     np.testing.assert_allclose(seq.timestamps, [1.0, 1.2, 1.3])
     assert seq.records[1].depth_path.name == "1.204000.png"
-    warnings = capsys.readouterr().err.splitlines()  # first "out of order" (1.195 was appended)
-    assert len(warnings) == 2 and "rgb.txt" in warnings[1]
-    assert "2 rgb frame(s) without a depth frame within 0.02 s" in warnings[1]
-    assert "largest gap to the nearest depth frame 0.096 s" in warnings[1]
+    warnings = capsys.readouterr().err.splitlines()
+    assert len(warnings) == 1 and "rgb.txt" in warnings[0]
+    assert "2 rgb frame(s) without a depth frame within 0.02 s" in warnings[0]
+    assert "largest gap to the nearest depth frame 0.096 s" in warnings[0]
 
 
 def test_tum_no_pair_at_all_is_an_error(tmp_path):

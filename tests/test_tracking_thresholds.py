@@ -48,13 +48,18 @@ def test_a_noisy_frame_at_its_true_pose_is_not_flagged(tmp_path):
     assert max(fits) > 0.45  # noise alone scores near the old fixed threshold of 0.5
 
 
-def test_depth_beyond_the_sensor_range_is_missing():
+def test_depth_outside_the_sensor_range_is_missing_and_counted():
     depth = np.full((4, 5), 2.0, np.float32)
     depth[0, :2] = 35.0
+    depth[1, 0] = 0.05  # nearer than any sensor measures
     frame = Frame(0, 0.0, np.zeros((4, 5, 3), np.uint8), depth, SMALL)
-    cut = frame.within_range(10.0)
-    assert (cut.depth[0, :2] == 0).all() and (cut.depth[1:] == 2.0).all() and cut.depth.dtype == np.float32
-    assert frame.within_range(0.0) is frame and frame.within_range(40.0) is frame
+    cut, dropped = frame.within_range(0.1, 10.0)
+    assert dropped == 3 and cut.depth.dtype == np.float32
+    assert (cut.depth[0, :2] == 0).all() and cut.depth[1, 0] == 0 and (cut.depth > 0).sum() == depth.size - 3
+    assert frame.within_range(0.0, 10.0)[1] == 2 and frame.within_range(0.1, 0.0)[1] == 1  # each bound alone
+    for no_cut in ((0.0, 0.0), (0.01, 40.0)):
+        same, n = frame.within_range(*no_cut)
+        assert same is frame and n == 0
     assert (frame.depth[0, :2] == 35.0).all()  # the input is not changed
 
 

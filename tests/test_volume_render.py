@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from scenes import SMALL, colour_image, plane_depth, sphere_depth
+from scenes import colour_image, plane_depth, sphere_depth
 from taichi_remix.geometry import Intrinsics, make_pose, se3_exp, so3_exp
 
 # Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).

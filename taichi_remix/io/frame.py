@@ -5,13 +5,14 @@ from __future__ import annotations
 from collections.abc import Iterator
 from collections.abc import Sequence as _SequenceABC
 import dataclasses
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ..errors import UserError, warn
+from ..errors import UnreadableFrame, UserError, warn
 from ..geometry import Intrinsics
 from .images import read_color, read_depth
 
@@ -36,11 +37,16 @@ class Frame:
     intrinsics: Intrinsics
     gt_pose: np.ndarray | None = None
 
-    def within_range(self, max_depth: float) -> Frame:
-        """This frame with depth beyond ``max_depth`` metres set to missing (itself when none is, or 0)."""
-        if max_depth <= 0 or not (self.depth > max_depth).any():
-            return self
-        return dataclasses.replace(self, depth=np.where(self.depth > max_depth, 0.0, self.depth).astype(np.float32))
+    def within_range(self, min_depth: float, max_depth: float) -> tuple[Frame, int]:
+        """This frame with depth outside [``min_depth``, ``max_depth``] metres set to missing (0 = no bound),
+        and how many readings that dropped (itself and 0 when none)."""
+        out = (self.depth > 0) & (self.depth < min_depth)
+        if max_depth > 0:
+            out |= self.depth > max_depth
+        dropped = int(out.sum())
+        if not dropped:
+            return self, 0
+        return dataclasses.replace(self, depth=np.where(out, 0.0, self.depth).astype(np.float32)), dropped
 
 
 @dataclass(frozen=True)
@@ -109,6 +115,16 @@ class Sequence(_SequenceABC):
         """[N] float64 timestamps of the frames."""
         return np.array([r.timestamp for r in self.records], dtype=np.float64)
 
+    def fingerprint(self) -> str:
+        """A short SHA-256 of what identifies the frames: the layout, the image size, and each frame's
+        timestamp and file names relative to the sequence folder (a moved sequence keeps it)."""
+        intr = self.intrinsics
+        h = hashlib.sha256(f"{self.layout} {intr.width}x{intr.height} {len(self.records)}".encode())
+        for r in self.records:
+            h.update(f"\n{r.timestamp:.6f} {_relative(r.rgb_path, self.path)} {_relative(r.depth_path, self.path)}"
+                     .encode())
+        return h.hexdigest()[:16]
+
     def select(self, start: int = 0, stride: int = 1, max_frames: int | None = None) -> Sequence:
         """The sub-sequence ``records[start::stride][:max_frames]`` (no pixels are loaded)."""
         if start < 0 or stride < 1 or (max_frames is not None and max_frames < 1):
@@ -119,12 +135,35 @@ class Sequence(_SequenceABC):
         out._warned = self._warned
         return out
 
+    def blank(self, i: int) -> Frame:
+        """Frame ``i`` without depth or colour: what stands in for a frame whose images cannot be read
+        (it is tracked and fused as a frame without depth, and keeps its place in the trajectory)."""
+        record, intr = self.records[i], self.intrinsics
+        self._empty.add(i)
+        return Frame(i, record.timestamp, np.zeros((intr.height, intr.width, 3), np.uint8),
+                     np.zeros((intr.height, intr.width), np.float32), intr, record.gt_pose)
+
     def _warn_once(self, key: str, message: str) -> None:
         if key not in self._warned:
             self._warned.add(key)
             warn(message)
 
     def _load(self, index: int, record: FrameRecord) -> Frame:
+        try:
+            rgb, depth = self._pixels(record)
+        except UserError as e:
+            raise UnreadableFrame(str(e)) from None
+        if not depth.any():
+            self._empty.add(index)
+            if len(self._empty) == len(self):
+                raise UserError(f"none of the {len(self)} depth images has a valid pixel (all 0 or invalid): "
+                                "nothing to reconstruct", path=self.path)
+            self._warn_once("empty", f"{record.depth_path}: no valid depth (every pixel 0 or invalid), the "
+                            "frame cannot be tracked or fused (further such frames not reported)")
+        return Frame(index, record.timestamp, rgb, depth, self.intrinsics, record.gt_pose)
+
+    def _pixels(self, record: FrameRecord) -> tuple[np.ndarray, np.ndarray]:
+        """(rgb, depth) of a frame, checked against the sequence's image size."""
         depth, n_nonfinite = read_depth(record.depth_path, self.depth_scale, self.invalid_depth)
         if n_nonfinite:
             self._warn_once("nonfinite", f"{record.depth_path}: {n_nonfinite} NaN/inf depth values "
@@ -142,11 +181,11 @@ class Sequence(_SequenceABC):
             self._warn_once("resize", f"colour {rgb.shape[1]}x{rgb.shape[0]} resized to the depth size "
                             f"{depth.shape[1]}x{depth.shape[0]} ({self.layout} exports them apart)")
             rgb = cv2.resize(rgb, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_AREA)
-        if not depth.any():
-            self._empty.add(index)
-            if len(self._empty) == len(self):
-                raise UserError(f"none of the {len(self)} depth images has a valid pixel (all 0 or invalid): "
-                                "nothing to reconstruct", path=self.path)
-            self._warn_once("empty", f"{record.depth_path}: no valid depth (every pixel 0 or invalid), the "
-                            "frame cannot be tracked or fused (further such frames not reported)")
-        return Frame(index, record.timestamp, rgb, depth, intr, record.gt_pose)
+        return rgb, depth
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return Path(path).relative_to(root).as_posix()
+    except ValueError:
+        return Path(path).as_posix()

@@ -14,6 +14,9 @@ LAYOUTS: tuple[str, ...] = tuple(READERS)  # ("tum", "3dmatch", "replica", "scan
 ALIASES = {"7scenes": "3dmatch"}
 
 
+DEPTH_SCALE_RANGE = (1e-3, 1e7)
+"""Depth units per metre a 16-bit image may use (kilometres to tenths of a micrometre)."""
+
 def detect_layout(path: str | os.PathLike) -> str:
     """The name of the layout of the sequence folder ``path``.
 
@@ -31,7 +34,8 @@ def detect_layout(path: str | os.PathLike) -> str:
 def open_sequence(path: str | os.PathLike, dataset: str | None = None,
                   intrinsics: tuple[float, float, float, float] | None = None,
                   depth_scale: float | None = None, start: int = 0, stride: int = 1,
-                  max_frames: int | None = None, tolerance: float = 0.02) -> Sequence:
+                  max_frames: int | None = None, tolerance: float = 0.02,
+                  sort_timestamps: bool = False) -> Sequence:
     """Open the RGB-D sequence in ``path``; pixels are loaded only when frames are accessed.
 
     Args:
@@ -41,13 +45,14 @@ def open_sequence(path: str | os.PathLike, dataset: str | None = None,
         depth_scale: depth units per metre in 16-bit images, overriding the layout's default.
         start, stride, max_frames: keep frames ``[start::stride][:max_frames]``.
         tolerance: seconds within which timestamps are matched (TUM streams, ground truth).
+        sort_timestamps: sort TUM list files whose timestamps go backwards (default: keep their order).
 
     Raises:
         UserError: a missing folder, an unknown layout, no frames, a missing or malformed file,
             nonsensical intrinsics or arguments; the message is one line naming the culprit.
     """
     root = _folder(path)
-    options = _options(intrinsics, depth_scale, tolerance)
+    options = _options(intrinsics, depth_scale, tolerance, sort_timestamps)
     if dataset is None:
         name = detect_layout(root)
     else:
@@ -74,15 +79,16 @@ def _folder(path: str | os.PathLike) -> Path:
 
 
 def _options(intrinsics: tuple[float, float, float, float] | None, depth_scale: float | None,
-             tolerance: float) -> Options:
+             tolerance: float, sort_timestamps: bool) -> Options:
     if intrinsics is not None:
         try:
             fx, fy, cx, cy = (float(v) for v in intrinsics)
         except (TypeError, ValueError):
             raise UserError(f"--intrinsics takes 4 numbers fx,fy,cx,cy, got {intrinsics!r}") from None
         intrinsics = (fx, fy, cx, cy)
-    if depth_scale is not None and not (depth_scale > 0 and math.isfinite(depth_scale)):
-        raise UserError(f"--depth-scale must be a positive number, got {depth_scale}")
+    if depth_scale is not None and not (DEPTH_SCALE_RANGE[0] <= depth_scale <= DEPTH_SCALE_RANGE[1]):
+        raise UserError(f"--depth-scale must be {DEPTH_SCALE_RANGE[0]:g} to {DEPTH_SCALE_RANGE[1]:g} depth units "
+                        f"per metre (1000: millimetres), got {depth_scale:g}")
     if not (tolerance >= 0 and math.isfinite(tolerance)):
         raise UserError(f"--tolerance must be a non-negative number of seconds, got {tolerance}")
-    return Options(intrinsics, depth_scale, tolerance)
+    return Options(intrinsics, depth_scale, tolerance, bool(sort_timestamps))

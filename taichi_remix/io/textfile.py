@@ -20,7 +20,7 @@ def read_number_rows(path: Path, width: int | None = None) -> list[tuple[int, li
     if not path.is_file():
         raise UserError("file not found", path=path)
     rows = []
-    for lineno, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+    for lineno, line in enumerate(path.read_text(encoding="utf-8-sig", errors="replace").splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue

@@ -83,6 +83,8 @@ class OnlineMap:
         self.history: list[tuple[str, float, dict[str, float]]] = []
         """(``map`` or ``ba``, milliseconds, loss terms) of every step."""
         self.refused = 0
+        self.final_steps_done = 0
+        """Steps of the final pass run (fewer than ``mapping.final_iterations`` when it was stopped)."""
         self.busy_s = 0.0
         """Seconds spent in :meth:`on_frame`."""
         self.activity: Activity | None = None
@@ -148,11 +150,13 @@ class OnlineMap:
             self.activity = None
         return last
 
-    def finish(self, on_step: Callable[[Activity], None] | None = None) -> dict[str, float] | None:
+    def finish(self, on_step: Callable[[Activity], None] | None = None,
+               should_stop: Callable[[], bool] | None = None) -> dict[str, float] | None:
         """After the last frame: ``mapping.final_iterations`` steps on keyframe rays, with every torch
-        thread (the frontend is done), calling ``on_step`` before each. A schedule that maps rarely (lite)
-        leaves most of the scene under-trained without them: on the 300-frame 640x480 room the lite mesh
-        was less accurate than the coarse grid's. Returns the last step's losses (None when none ran)."""
+        thread (the frontend is done), calling ``on_step`` before each and ending early once
+        ``should_stop`` says so. A schedule that maps rarely (lite) leaves most of the scene under-trained
+        without them: on the 300-frame 640x480 room the lite mesh was less accurate than the coarse
+        grid's. Returns the last step's losses (None when none ran)."""
         if self.mapper is None or self.cfg.mapping.final_iterations <= 0:
             return None
         t0 = time.perf_counter()
@@ -161,12 +165,15 @@ class OnlineMap:
         try:
             last = None
             for i in range(total):
+                if should_stop is not None and should_stop():
+                    break
                 self.activity = Activity("final pass", i, total)
                 if on_step is not None:
                     on_step(self.activity)
                 with section("final pass"):
                     last = self.mapper.step()
                 self.history.append(("final", self.mapper.step_ms[-1], last))
+                self.final_steps_done = i + 1
             if on_step is not None:
                 on_step(Activity("final pass", total, total))
         finally:

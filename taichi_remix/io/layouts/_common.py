@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from collections.abc import Callable, Hashable
@@ -19,6 +20,8 @@ from ..images import read_depth
 from ..textfile import read_number_rows
 
 Key = TypeVar("Key", bound=Hashable)
+MAX_IMAGE_SIZE = 100_000
+"""Pixels along an image axis that a camera file may declare."""
 
 
 @dataclass(frozen=True)
@@ -29,11 +32,14 @@ class Options:
         intrinsics: (fx, fy, cx, cy) replacing the layout's intrinsics, or None.
         depth_scale: depth units per metre replacing the layout's default, or None.
         tolerance: seconds within which timestamps of different streams are matched.
+        sort_timestamps: sort list files whose timestamps go backwards, instead of keeping the file's
+            order (the recording's, as recorders write them; a clock reset every frame goes backwards).
     """
 
     intrinsics: tuple[float, float, float, float] | None = None
     depth_scale: float | None = None
     tolerance: float = 0.02
+    sort_timestamps: bool = False
 
 
 @dataclass(frozen=True)
@@ -140,7 +146,7 @@ def read_json_object(path: Path) -> dict[str, Any]:
         UserError: the file is not valid JSON or holds something other than an object.
     """
     try:
-        data = json.loads(path.read_text(encoding="utf-8", errors="replace"))
+        data = json.loads(path.read_text(encoding="utf-8-sig", errors="replace"))
     except json.JSONDecodeError as e:
         raise UserError(f"not valid JSON ({e.msg} at line {e.lineno})", path=path) from None
     if not isinstance(data, dict):
@@ -149,11 +155,21 @@ def read_json_object(path: Path) -> dict[str, Any]:
 
 
 def json_number(data: dict[str, Any], key: str, path: Path) -> float:
-    """``data[key]`` as a float; a missing or non-numeric entry is a UserError naming ``key``."""
+    """``data[key]`` as a float; a missing, non-numeric or non-finite entry (JSON readers take NaN, and
+    1e400 as infinity) is a UserError naming ``key``."""
     value = data.get(key)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise UserError(f"{key!r} must be a number, got {value!r}", path=path)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise UserError(f"{key!r} must be a finite number, got {value!r}", path=path)
     return float(value)
+
+
+def json_size(data: dict[str, Any], key: str, path: Path) -> int:
+    """``data[key]`` as an image size in pixels (a whole number from 1 to :data:`MAX_IMAGE_SIZE`)."""
+    value = json_number(data, key, path)
+    if not (value == int(value) and 1 <= value <= MAX_IMAGE_SIZE):
+        raise UserError(f"{key!r} must be a whole number of pixels from 1 to {MAX_IMAGE_SIZE}, got {value:g}",
+                        path=path)
+    return int(value)
 
 
 def nearest(reference: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

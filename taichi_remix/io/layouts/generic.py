@@ -17,7 +17,7 @@ import numpy as np
 from ...errors import UserError
 from ..frame import FrameRecord, Sequence
 from ..trajectory import read_open3d_log, read_tum
-from ._common import (Camera, Options, build_sequence, json_number, nearest, pair_images, read_json_object,
+from ._common import (Camera, Options, build_sequence, json_size, nearest, pair_images, read_json_object,
                       scan)
 
 NAME = "generic"
@@ -63,9 +63,9 @@ def _camera(root: Path) -> Camera | None:
     m = data.get("intrinsic_matrix")
     if not isinstance(m, list) or len(m) != 9 or not all(isinstance(v, (int, float)) for v in m):
         raise UserError("'intrinsic_matrix' must be 9 numbers (a 3x3 matrix, column-major)", path=path)
-    width, height = json_number(data, "width", path), json_number(data, "height", path)
+    width, height = json_size(data, "width", path), json_size(data, "height", path)
     # Column-major, as Open3D writes it: fx, 0, 0, 0, fy, 0, cx, cy, 1.
-    return Camera(m[0], m[4], m[6], m[7], source=str(path), width=int(width), height=int(height))
+    return Camera(m[0], m[4], m[6], m[7], source=str(path), width=width, height=height)
 
 
 def _trajectory(root: Path, n_frames: int, tolerance: float) -> list[np.ndarray | None]:

@@ -15,7 +15,8 @@ from pathlib import Path
 from ...errors import UserError
 from ..frame import FrameRecord, Sequence
 from ..trajectory import read_matrix_per_line
-from ._common import Camera, Options, build_sequence, json_number, pair_images, read_json_object, scan
+from ._common import (Camera, Options, build_sequence, json_number, json_size, pair_images, read_json_object,
+                      scan)
 
 NAME = "replica"
 NEEDS = ("results/frameNNNNNN.jpg and results/depthNNNNNN.png, in the folder or in its one scene "
@@ -70,8 +71,9 @@ def _camera_block(path: Path) -> dict:
 
 def _camera(path: Path) -> Camera:
     camera = _camera_block(path)
-    fx, fy, cx, cy, w, h = (json_number(camera, k, path) for k in ("fx", "fy", "cx", "cy", "w", "h"))
-    return Camera(fx, fy, cx, cy, source=str(path), width=int(w), height=int(h))
+    fx, fy, cx, cy = (json_number(camera, k, path) for k in ("fx", "fy", "cx", "cy"))
+    return Camera(fx, fy, cx, cy, source=str(path), width=json_size(camera, "w", path),
+                  height=json_size(camera, "h", path))
 
 
 def _depth_scale(path: Path) -> float:

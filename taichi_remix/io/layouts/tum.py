@@ -39,10 +39,11 @@ def read(root: Path, options: Options) -> Sequence:
     """Open a TUM sequence (see the module docstring for the pairing rules)."""
     assoc = root / "associations.txt"
     if assoc.is_file():
-        times, rgb, depth = _read_associations(assoc)
+        times, rgb, depth = _read_associations(assoc, options.sort_timestamps)
         sources = (assoc.name, assoc.name)
     else:
-        times, rgb, depth = _associate(root / "rgb.txt", root / "depth.txt", options.tolerance)
+        times, rgb, depth = _associate(root / "rgb.txt", root / "depth.txt", options.tolerance,
+                                       options.sort_timestamps)
         sources = ("rgb.txt", "depth.txt")
     poses = _ground_truth(root / "groundtruth.txt", times, options.tolerance)
     records = [FrameRecord(float(t), root / r, root / d, p) for t, r, d, p in zip(times, rgb, depth, poses)]
@@ -59,27 +60,30 @@ def _lines(path: Path) -> list[tuple[int, str]]:
     """(line number, stripped text) of the lines that are neither blank nor '#' comments."""
     if not path.is_file():
         raise UserError("file not found", path=path)
-    text = path.read_text(encoding="utf-8", errors="replace")
+    text = path.read_text(encoding="utf-8-sig", errors="replace")
     return [(n, line.strip()) for n, line in enumerate(text.splitlines(), 1)
             if line.strip() and not line.lstrip().startswith("#")]
 
 
-def _read_list(path: Path) -> tuple[np.ndarray, list[str]]:
-    """Timestamps and relative paths of a TUM list file, sorted, one entry per timestamp."""
-    times, names = [], []
+def _read_list(path: Path, sort: bool) -> tuple[np.ndarray, list[str], bool]:
+    """Timestamps and relative paths of a TUM list file in recording order (:func:`_ordered`), and
+    whether that order is by time."""
+    times, names, lines = [], [], []
     for lineno, line in _lines(path):
         parts = line.split(None, 1)
         if len(parts) < 2:
             raise UserError(f"line {lineno}: expected '<timestamp> <image path>'", path=path)
         times.append(_timestamp(parts[0], path, lineno))
         names.append(parts[1])
-    return _sorted_unique(path, np.array(times, dtype=np.float64), names)
+        lines.append(lineno)
+    return _ordered(path, np.array(times, dtype=np.float64), names, lines, sort)
 
 
-def _read_associations(path: Path) -> tuple[np.ndarray, list[str], list[str]]:
+def _read_associations(path: Path, sort: bool) -> tuple[np.ndarray, list[str], list[str]]:
     """rgb timestamps, rgb paths and depth paths of an ``associations.txt`` (columns in either order)."""
-    times, rgb, depth = [], [], []
+    times, rgb, depth, lines = [], [], [], []
     for lineno, line in _lines(path):
+        lines.append(lineno)
         values = line.split()
         if len(values) != 4:
             raise UserError(f"line {lineno}: expected '<time> <image> <time> <image>'", path=path)
@@ -91,8 +95,8 @@ def _read_associations(path: Path) -> tuple[np.ndarray, list[str], list[str]]:
         times.append(_timestamp(values[c], path, lineno))
         rgb.append(values[c + 1])
         depth.append(values[3 - c])
-    times_sorted, order = _sorted_unique(path, np.array(times, dtype=np.float64), list(range(len(rgb))))
-    return times_sorted, [rgb[i] for i in order], [depth[i] for i in order]
+    times_ordered, order, _ = _ordered(path, np.array(times, dtype=np.float64), list(range(len(rgb))), lines, sort)
+    return times_ordered, [rgb[i] for i in order], [depth[i] for i in order]
 
 
 def _timestamp(text: str, path: Path, lineno: int) -> float:
@@ -103,6 +107,21 @@ def _timestamp(text: str, path: Path, lineno: int) -> float:
     if not np.isfinite(value):
         raise UserError(f"line {lineno}: bad timestamp {text[:40]!r}", path=path)
     return value
+
+
+def _ordered(path: Path, times: np.ndarray, items: list, lines: list[int], sort: bool
+             ) -> tuple[np.ndarray, list, bool]:
+    """(times, items, by time) in recording order: as the file lists them when their timestamps go
+    backwards (recorders write frames in order; a clock reset every frame runs backwards), with one
+    warning, unless ``sort``; else sorted, one entry per timestamp (:func:`_sorted_unique`)."""
+    back = np.flatnonzero(times[1:] < times[:-1])
+    if len(back) and not sort:
+        more = f" and {len(back) - 1} more places" if len(back) > 1 else ""
+        warn(f"{path}: timestamps go backwards (line {lines[back[0] + 1]}{more}): frames kept in the file's "
+             "order (--sort-timestamps sorts them)")
+        return times, items, False
+    t, kept = _sorted_unique(path, times, items)
+    return t, kept, True
 
 
 def _sorted_unique(path: Path, times: np.ndarray, items: list) -> tuple[np.ndarray, list]:
@@ -122,10 +141,18 @@ def _sorted_unique(path: Path, times: np.ndarray, items: list) -> tuple[np.ndarr
     return t[keep], [items[i] for i in order]
 
 
-def _associate(rgb_list: Path, depth_list: Path, tolerance: float) -> tuple[np.ndarray, list[str], list[str]]:
-    """Pair the two streams one-to-one, closest pairs first; unpaired rgb frames are dropped (one warning)."""
-    rgb_t, rgb = _read_list(rgb_list)
-    depth_t, depth = _read_list(depth_list)
+def _associate(rgb_list: Path, depth_list: Path, tolerance: float, sort: bool
+               ) -> tuple[np.ndarray, list[str], list[str]]:
+    """Pair the two streams one-to-one, closest pairs first; unpaired rgb frames are dropped (one warning).
+    Lists in file order whose timestamps go backwards are paired line by line."""
+    rgb_t, rgb, rgb_by_time = _read_list(rgb_list, sort)
+    depth_t, depth, depth_by_time = _read_list(depth_list, sort)
+    if not (rgb_by_time and depth_by_time):
+        if len(rgb) != len(depth):
+            raise UserError(f"timestamps that go backwards pair colour and depth line by line, but this file "
+                            f"lists {len(rgb)} images and {depth_list.name} {len(depth)}: write an "
+                            "associations.txt, or pass --sort-timestamps", path=rgb_list)
+        return rgb_t, rgb, depth
     if not len(rgb_t) or not len(depth_t):
         return np.zeros(0), [], []  # an empty sequence, reported as such by build_sequence
     # Candidate pairs: for each rgb frame, the (sorted) depth frames within the tolerance. Their number
