@@ -12,7 +12,6 @@ mixed mesh's accuracy and completion ratio at 5 cm when ``--mesh`` is given.
 """
 
 import argparse
-import dataclasses
 import multiprocessing
 import resource
 import sys
@@ -116,10 +115,10 @@ def run_variant(args, poses, ok, mode: str, k: float) -> tuple[float, str]:
     from taichi_remix.slam import Reconstruction
 
     path, frames = _frames(args)
-    given = [dataclasses.replace(f, gt_pose=poses[f.index] if f.index in ok else None) for f in frames]
+    given = np.array([p if i in ok else np.full((4, 4), np.nan) for i, p in enumerate(poses)])  # NaN: no pose
     cfg = load_config(config="synthetic", overrides=[*args.set, f"ba.mode={mode}", f"ba.amplification={k}"])
-    recon = Reconstruction(cfg, ground_truth=True, residual=True, threaded=False)
-    recon.run(given)
+    recon = Reconstruction(cfg, given, residual=True, threaded=False)
+    recon.run(frames)
     extra = f", {recon.backend.refused} re-fusions"
     if args.mesh:
         extra += ", accuracy {:.2f} cm, ratio@5cm {:.3f}".format(*mesh_figures(recon, path))

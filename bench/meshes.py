@@ -12,6 +12,7 @@ goes in its own process (a process holds the volumes of about three runs).
 
     python bench/meshes.py                        # quick-start room (noise-free), Kinect apartment
     python bench/meshes.py --seq SEQ --poses gt tracked --preset lite
+    python bench/meshes.py --set mapping.warmup_iterations=100   # a config variant, every run
 """
 
 import argparse
@@ -33,7 +34,7 @@ DEFAULT_SEQUENCES = (
 )
 
 
-def run(seq_path: str, poses: str, preset: str):
+def run(seq_path: str, poses: str, preset: str, overrides: list[str]):
     """(sequence, reconstruction, fine fusion, seconds) of one deterministic run."""
     from taichi_remix.config_files import dataset_config_for, load_config
     from taichi_remix.fusion import KnownPoseFusion
@@ -41,8 +42,8 @@ def run(seq_path: str, poses: str, preset: str):
     from taichi_remix.slam import Reconstruction
 
     seq = open_sequence(seq_path)
-    cfg = load_config(preset, dataset_config_for(seq.layout, seq.path), ["system.deterministic=true"])
-    recon = Reconstruction(cfg, ground_truth=poses == "gt")
+    cfg = load_config(preset, dataset_config_for(seq.layout, seq.path), ["system.deterministic=true", *overrides])
+    recon = Reconstruction(cfg, poses)
     fine = KnownPoseFusion.from_config(cfg, fine=True)
     t0 = time.perf_counter()
     for frame in seq:
@@ -62,20 +63,24 @@ def main() -> None:
     ap.add_argument("--seq", nargs="+", default=None, help="sequences with gt_mesh.ply (default: two synthetic)")
     ap.add_argument("--poses", nargs="+", choices=("gt", "tracked"), default=("tracked",))
     ap.add_argument("--preset", default="lite")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a config override for every run (repeatable), e.g. mapping.warmup_iterations=100")
     ap.add_argument("--one", nargs=2, metavar=("SEQ", "POSES"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
-        measure(args.one[0], args.one[1], args.preset)
+        measure(args.one[0], args.one[1], args.preset, args.set)
         return
     sequences = args.seq or [synthetic(s) for s in DEFAULT_SEQUENCES]
-    print(f"{args.preset} preset; each run in its own process; meshes culled and scored as `taichi-remix eval` does")
+    print(f"{args.preset} preset{''.join(f', {o}' for o in args.set)}; each run in its own process; meshes culled "
+          "and scored as `taichi-remix eval` does")
     print(HEADER, flush=True)
     for seq_path in sequences:
         for poses in args.poses:
-            subprocess.run([sys.executable, __file__, "--one", seq_path, poses, "--preset", args.preset], check=True)
+            subprocess.run([sys.executable, __file__, "--one", seq_path, poses, "--preset", args.preset,
+                            *(f"--set={o}" for o in args.set)], check=True)
 
 
-def measure(seq_path: str, poses: str, preset: str) -> None:
+def measure(seq_path: str, poses: str, preset: str, overrides: list[str]) -> None:
     """Print the rows of one sequence at one kind of poses."""
     from taichi_remix.backend import init_backend
 
@@ -87,7 +92,7 @@ def measure(seq_path: str, poses: str, preset: str) -> None:
     from taichi_remix.mapping.mesh import mixed_mesh
     from taichi_remix.volume.mesh import extract_mesh
 
-    seq, recon, fine, seconds = run(seq_path, poses, preset)
+    seq, recon, fine, seconds = run(seq_path, poses, preset, overrides)
     truth_poses = [f.gt_pose for f in seq]
     frontend, final = recon.frontend_poses, recon.poses
     every = range(0, len(seq), 5)

@@ -111,9 +111,9 @@ def main() -> None:
                            check=True, env=env, capture_output=True, text=True)
     o3d = json.loads(track.stdout.strip().splitlines()[-1])
     os.replace(o3d["trajectory"], o3d_dir / "traj.txt")
-    from taichi_remix.run_folder import write_record
+    from taichi_remix.run_folder import RunFolder
 
-    write_record(o3d_dir, Path(seq), {"dataset": None, "intrinsics": None, "depth_scale": None, "start": 0, "stride": 1,
+    RunFolder(o3d_dir).write_record(Path(seq), {"dataset": None, "intrinsics": None, "depth_scale": None, "start": 0, "stride": 1,
                                           "max_frames": args.frames, "tolerance": 0.02}, command="open3d frame-to-model")  # for eval
     o3d_ms = o3d["total_ms"]["mean"] if o3d["total_ms"]["n"] else float(np.mean(o3d["per_frame_total_ms"]))
     rows = [_row("Open3D", o3d_ms, _evaluate(o3d_dir, seq, reference, env), o3d["peak_rss_mib"], None)]

@@ -32,14 +32,11 @@ def evaluate(ctx: click.Context, run_dir: Path, gt_sequence: Path | None, gt_mes
     """
     from taichi_remix.backend import init_backend
     from taichi_remix.eval.report import EvalOptions, evaluate_run, summary
-    from taichi_remix.run_folder import ground_truth_mesh, read_record
+    from taichi_remix.run_folder import RunFolder, ground_truth_mesh
 
-    record = read_record(run_dir)
-    path = gt_sequence or Path(record["sequence"]["path"])
-    options = dict(record["sequence"]["options"])
-    if options.get("intrinsics") is not None:
-        options["intrinsics"] = tuple(options["intrinsics"])
-    sequence = open_from_options(str(path), **options)
+    folder = RunFolder.open(run_dir)
+    path = gt_sequence or folder.sequence_path
+    sequence = open_from_options(str(path), **folder.sequence_options())
     init_backend(ctx.obj["arch"], ctx.obj["threads"])
     metrics = evaluate_run(run_dir, sequence, ground_truth_mesh(path, gt_mesh),
                            EvalOptions(align_scale, icp, spacing, cull_every, render_every))

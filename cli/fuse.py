@@ -14,7 +14,7 @@ from click.core import ParameterSource
 
 from taichi_remix.errors import UserError
 from taichi_remix.profiling import PROFILE, section
-from taichi_remix.run_folder import CHECKPOINT, RECORD, RunLock
+from taichi_remix.run_folder import CHECKPOINT, RECORD, RunFolder
 
 from .options import config_options, open_from_options, sequence_options
 
@@ -27,7 +27,6 @@ if TYPE_CHECKING:
     from taichi_remix.slam import Reconstruction
 
 ATE_EVERY = 10  # frames between running-ATE updates on the progress line
-RESIDUAL_STATE = Path("checkpoint") / "residual.pt"
 RUN_SETTINGS = ("poses", "out", "residual", "ba", "preset", "config_file", "overrides", "dataset", "intrinsics",
                 "depth_scale", "start", "stride", "max_frames", "tolerance")  # fixed by the run: not with --resume
 
@@ -36,14 +35,12 @@ RUN_SETTINGS = ("poses", "out", "residual", "ba", "preset", "config_file", "over
 class _Run:
     """What a fuse invocation works on."""
 
-    folder: Path
+    folder: RunFolder
     sequence: Sequence
     sequence_path: Path
     cfg: Config
-    poses: str
     recon: Reconstruction
     backend: Backend
-    lock: RunLock
 
 
 @click.command()
@@ -126,7 +123,7 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
         _write_outputs(run, evaluate, gt_mesh)
         from taichi_remix.io.atomic import write_text_atomic
 
-        write_text_atomic(run.folder / "profile.csv", PROFILE.csv())  # now with the mesh and the evaluation
+        write_text_atomic(run.folder.path / "profile.csv", PROFILE.csv())  # now with the mesh and the evaluation
         if profile:
             click.echo(f"where the time went ({run.recon.next_frame} frames; the mapping worker's sections "
                        f"overlap the frontend's):\n{PROFILE.table(run.recon.next_frame)}")
@@ -136,7 +133,7 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
                        f"stopped after {steps} steps and every output holds the state reached", err=True)
             sys.exit(128 + stop.signal)
     finally:
-        run.lock.release()
+        run.folder.release()
 
 
 def default_preset(arch: str) -> str:
@@ -150,13 +147,11 @@ def default_preset(arch: str) -> str:
 
 
 def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, force: bool, residual: str | None,
-             ba: str | None,
-             preset: str | None, config_file: str | None, overrides: tuple[str, ...],
+             ba: str | None, preset: str | None, config_file: str | None, overrides: tuple[str, ...],
              seq_options: dict[str, Any]) -> _Run:
     from taichi_remix.backend import init_backend
     from taichi_remix.config_checks import check_memory
-    from taichi_remix.config_files import dataset_config_for, load_config, write_config
-    from taichi_remix.run_folder import make_run_dir, write_record
+    from taichi_remix.config_files import dataset_config_for, load_config
     from taichi_remix.slam import Reconstruction
 
     sequence = open_from_options(str(seq), **seq_options)
@@ -166,49 +161,45 @@ def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, force:
     flags = ([f"residual.enabled={residual == 'on'}"] if residual else []) + ([f"ba.mode={ba}"] if ba else [])
     cfg = load_config(preset, config_name, [*overrides, *flags])  # mistakes fail before Taichi starts
     check_memory(cfg, len(sequence), sequence.intrinsics.width, sequence.intrinsics.height)
-    folder, lock = make_run_dir(out, force=force, inputs=(seq, sequence.path))  # and so does the folder's
+    folder = RunFolder.create(out, force=force, inputs=(seq, sequence.path))  # and so does the folder's
     try:
         backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
         if preset is None and config_file is None:
             preset = default_preset(backend.arch)
             cfg = load_config(preset, config_name, [*overrides, *flags])
-        run_id = write_record(folder, seq, seq_options, sequence.fingerprint(), command="fuse", poses=poses,
-                              preset=preset, config=config_name, overrides=[*overrides, *flags])
-        write_config(cfg, folder / "config.yaml", header=f"taichi-remix fuse {seq} --poses {poses}\n"
-                     f"preset {preset or 'default'}, config {config_name or 'none'}, overrides {list(overrides)}")
-        recon = Reconstruction(cfg, ground_truth=poses == "gt")
+        run_id = folder.write_record(seq, seq_options, sequence.fingerprint(), command="fuse", poses=poses,
+                                     preset=preset, config=config_name, overrides=[*overrides, *flags])
+        folder.write_config(cfg, header=f"taichi-remix fuse {seq} --poses {poses}\npreset {preset or 'default'}, "
+                                        f"config {config_name or 'none'}, overrides {list(overrides)}")
+        recon = Reconstruction(cfg, poses)
         recon.owner = {"run_id": run_id}
     except BaseException:
-        lock.release()
+        folder.release()
         raise
-    return _Run(folder, sequence, seq, cfg, poses, recon, backend, lock)
+    return _Run(folder, sequence, seq, cfg, recon, backend)
 
 
-def _resumed_run(ctx: click.Context, folder: Path, seq: Path | None) -> _Run:
+def _resumed_run(ctx: click.Context, path: Path, seq: Path | None) -> _Run:
     from taichi_remix.backend import init_backend
-    from taichi_remix.config_files import changed_keys, load_config
+    from taichi_remix.config_files import changed_keys
     from taichi_remix.errors import notice
-    from taichi_remix.run_folder import read_record, relocate_sequence
     from taichi_remix.slam import Reconstruction
 
-    record = read_record(folder)
-    lock = RunLock(folder)
+    folder = RunFolder.open(path, write=True)
     try:
-        checkpoint = folder / CHECKPOINT
-        options = dict(record["sequence"]["options"])
-        if options.get("intrinsics") is not None:
-            options["intrinsics"] = tuple(options["intrinsics"])
-        path = seq or Path(record["sequence"]["path"])
-        sequence = open_from_options(str(path), **options)
+        record = folder.record
+        seq_path = seq or folder.sequence_path
+        sequence = open_from_options(str(seq_path), **folder.sequence_options())
         recorded = record["sequence"].get("fingerprint")
         if recorded is not None and sequence.fingerprint() != recorded:
-            raise UserError(f"these are not the frames the run in {folder} read (their names, timestamps or "
-                            f"count differ from its {RECORD}): resume it with its own sequence", path=path)
-        cfg = load_config(config=folder / "config.yaml")
+            raise UserError(f"these are not the frames the run in {path} read (their names, timestamps or "
+                            f"count differ from its {RECORD}): resume it with its own sequence", path=seq_path)
+        cfg = folder.config()
         backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
+        checkpoint = folder.checkpoint
         if not checkpoint.is_file():  # killed before its first checkpoint: the run starts over in place
-            notice(f"no checkpoint in {folder} yet: starting its run over")
-            recon = Reconstruction(cfg, ground_truth=record.get("poses") == "gt")
+            notice(f"no checkpoint in {path} yet: starting its run over")
+            recon = Reconstruction(cfg, record.get("poses", "tracked"))
             recon.owner = {"run_id": record.get("run_id")}
         else:
             try:
@@ -223,19 +214,19 @@ def _resumed_run(ctx: click.Context, folder: Path, seq: Path | None) -> _Run:
                                 "resumed here", path=checkpoint)
         if recon.next_frame > len(sequence):
             raise UserError(f"the checkpoint is at frame {recon.next_frame} but the sequence has only "
-                            f"{len(sequence)} frames", path=path)
+                            f"{len(sequence)} frames", path=seq_path)
         changed = changed_keys(recon.cfg, cfg)
         if changed:
             raise UserError(f"differs from the config the run started with ({', '.join(changed)}); a run "
                             "continues with its own config: undo the edit, or start a new run",
-                            path=folder / "config.yaml")
+                            path=path / RunFolder.CONFIG)
         if seq is not None:
-            relocate_sequence(folder, record, seq)  # eval finds the frames where they are now
+            folder.relocate_sequence(seq)  # eval finds the frames where they are now
     except BaseException:
-        lock.release()
+        folder.release()
         raise
-    notice(f"resuming {folder} at frame {recon.next_frame} of {len(sequence)}")
-    return _Run(folder, sequence, path, cfg, record.get("poses", "tracked"), recon, backend, lock)
+    notice(f"resuming {path} at frame {recon.next_frame} of {len(sequence)}")
+    return _Run(folder, sequence, seq_path, cfg, recon, backend)
 
 
 class _Stop:
@@ -304,7 +295,7 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
             if report.losses:
                 status["map"] = (f"map loss {report.losses['total']:.4f} "
                                  f"({recon.backend.ms_per_step('map'):.0f} ms/step)")
-            if truth is not None and run.poses == "tracked" and n % ATE_EVERY == 0 and n >= 3:
+            if truth is not None and recon.pose_source.tracks and n % ATE_EVERY == 0 and n >= 3:
                 try:
                     status["ate"] = f"ATE {100 * ate(recon.timestamps, recon.frontend_poses, *truth).rmse:.2f} cm"
                 except ValueError:
@@ -332,8 +323,8 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
             bar.set_postfix_str(", ".join(v for v in status.values() if v))
 
         frames = _readable_frames(sequence, first, run.cfg.system.max_unreadable_frames)
-        return recon.run(frames, progress, checkpoint=run.folder / CHECKPOINT, should_stop=should_stop,
-                         on_backend=on_backend)
+        return recon.run(frames, progress, checkpoint=run.folder.checkpoint, should_stop=should_stop,
+                         on_backend=on_backend).finished
 
 
 def _readable_frames(sequence: Sequence, first: int, limit: int) -> Iterator[Frame]:
@@ -356,38 +347,26 @@ def _readable_frames(sequence: Sequence, first: int, limit: int) -> Iterator[Fra
         yield frame
 
 
-def _write_trajectories(run: _Run) -> None:
-    from taichi_remix.io.atomic import write_text_atomic
-    from taichi_remix.io.trajectory import write_tum
-
-    recon = run.recon
-    write_tum(run.folder / "traj.txt", recon.timestamps, recon.poses)
-    write_tum(run.folder / "traj_frontend.txt", recon.timestamps, recon.frontend_poses)
-    write_text_atomic(run.folder / "timings.csv", recon.frontend.fusion.timings_csv())
-    write_text_atomic(run.folder / "profile.csv", PROFILE.csv())
-    if run.poses == "tracked":
-        write_text_atomic(run.folder / "tracking.csv", recon.frontend.tracking_csv())
-
-
 def _write_partial(run: _Run, failed: bool = False) -> None:
     """The trajectory of the frames done and, after a failure (a stop wrote one already), a checkpoint."""
     from taichi_remix.errors import notice
 
-    _write_trajectories(run)
+    run.folder.save_progress(run.recon)
     done = f"{run.recon.next_frame} of {len(run.sequence)} frames"
+    where = run.folder.path
     if failed:
         wrote = "traj.txt, traj_frontend.txt"
         try:
             if run.recon.next_frame:
-                run.recon.checkpoint(run.folder / CHECKPOINT)
+                run.recon.checkpoint(run.folder.checkpoint)
                 wrote += f" and {CHECKPOINT}"
         except UserError:  # the failure itself was the checkpoint's: the previous one stays
             pass
         notice(f"stopped after {done}; wrote {wrote}; once the problem is fixed continue with: "
-               f"taichi-remix fuse --resume {run.folder}")
+               f"taichi-remix fuse --resume {where}")
         return
     click.echo(f"taichi-remix: interrupted after {done}; wrote traj.txt, traj_frontend.txt and {CHECKPOINT}; "
-               f"continue with: taichi-remix fuse --resume {run.folder}", err=True)
+               f"continue with: taichi-remix fuse --resume {where}", err=True)
 
 
 def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
@@ -396,36 +375,20 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
     from taichi_remix.errors import notice, warn
     from taichi_remix.eval.report import evaluate_run, summary
     from taichi_remix.io.atomic import write_text_atomic
-    from taichi_remix.io.mesh import write_ply
     from taichi_remix.run_folder import frame_ranges, ground_truth_mesh, run_info
-    from taichi_remix.volume.mesh import extract_mesh
 
-    recon, folder, mapping = run.recon, run.folder, run.recon.backend
-    _write_trajectories(run)
-    fusion = recon.frontend.fusion
-    if mapping is not None and mapping.field is not None:
-        from taichi_remix.mapping.mesh import mixed_mesh
-
-        with section("mesh"):
-            fine = mixed_mesh(mapping.field)
-        mapping.save(folder / RESIDUAL_STATE)
-        write_text_atomic(folder / "mapping.csv", mapping.csv())
+    recon, folder, mapping = run.recon, run.folder.path, run.recon.backend
+    if recon.mesh_source == "coarse":
+        warn("the mixed field never started (no keyframe was mapped): mesh.ply is the coarse grid's mesh")
+    written = run.folder.save_outputs(recon)
+    if recon.mesh_source == "mixed":
         click.echo(f"mapping: {mapping.steps('map')} steps, median {mapping.ms_per_step('map'):.0f} ms/step, "
                    f"then {mapping.steps('final')} final steps; "
                    f"BA ({run.cfg.ba.mode}): {mapping.steps('ba')} steps, median "
                    f"{mapping.ms_per_step('ba'):.0f} ms/step, {mapping.refused} keyframe re-fusions"
                    + (f"; worker overlap {100 * recon.overlap:.0f} %" if recon.threaded else ""))
-    elif fusion.fine is not None:
-        with section("mesh"):
-            fine = extract_mesh(fusion.fine)
-    else:
-        warn("the mixed field never started (no keyframe was mapped): mesh.ply is the coarse grid's mesh")
-        fine = extract_mesh(fusion.coarse.volume)
-    write_ply(folder / "mesh.ply", fine.vertices, fine.faces, fine.colors, fine.normals)
-    coarse = extract_mesh(fusion.coarse.volume)
-    write_ply(folder / "mesh_coarse.ply", coarse.vertices, coarse.faces, coarse.colors, coarse.normals)
     info = run_info(run.cfg, recon, recon.wall_s, run.backend)
-    tracking = run.poses == "tracked"
+    tracking = recon.pose_source.tracks
     click.echo(f"{'tracked and fused' if tracking else 'fused'} {info['frames']} frames at "
                f"{info['total_fps']:.2f} frames/s on {run.backend.arch}")
     flagged = recon.frontend.flagged()
@@ -434,7 +397,7 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
         warn(f"{len(flagged)} frame(s) could not be tracked and were not fused (frames {ranges}; poses "
              f"interpolated across each gap); see {folder / 'tracking.csv'}")
     elif flagged:
-        warn(f"{len(flagged)} frame(s) without a ground-truth pose were not fused (first: frame {flagged[0]})")
+        warn(f"{len(flagged)} frame(s) without a known pose were not fused (first: frame {flagged[0]})")
     if evaluate:
         with section("evaluation"):
             metrics = evaluate_run(folder, run.sequence, ground_truth_mesh(run.sequence_path, gt_mesh), run_info=info)
@@ -450,8 +413,6 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
                 click.echo(f"ATE RMSE {100 * result.rmse:.2f} cm over {result.matched} frames")
             except ValueError as e:
                 notice(f"no ATE ({e})")
-    click.echo(f"wrote {folder}: traj.txt, traj_frontend.txt, mesh.ply ({len(fine.faces)} faces), mesh_coarse.ply "
-               f"({len(coarse.faces)} faces), config.yaml, run.json, metrics.json, timings.csv, profile.csv"
-               + (", tracking.csv" if tracking else "")
-               + (f", mapping.csv, {RESIDUAL_STATE}" if mapping is not None and mapping.mapper else "")
+    names = [f"{name} ({len(mesh.faces)} faces)" if mesh is not None else name for name, mesh in written.items()]
+    click.echo(f"wrote {folder}: {', '.join(names)}, {RunFolder.CONFIG}, {RECORD}, metrics.json"
                + (", trajectory.png, mesh_error.ply, views/" if evaluate else ""))

@@ -7,8 +7,9 @@ from the last good pose; when that start fits badly (the camera moved on while l
 searches wide against the coarse grid. Once a frame is tracked, the lost frames' poses are interpolated
 (by timestamp) between the poses on either side of the gap; until then they hold the last good pose.
 
-With ``ground_truth=True`` (``fuse --poses gt``) nothing is tracked: every frame is fused at its
-ground-truth pose, and a frame without one is reported (``ok`` false) and not fused.
+With known poses (a :class:`~taichi_remix.pose_source.PoseSource` of ground truth, ``fuse --poses gt``, or
+of given poses) nothing is tracked: every frame is fused at its pose, and a frame without one is
+reported (``ok`` false) and not fused.
 """
 
 import math
@@ -23,6 +24,7 @@ from .config import Config
 from .fusion import KnownPoseFusion
 from .geometry import interpolate_pose, invert
 from .io.frame import Frame
+from .pose_source import PoseSource
 from .profiling import section
 from .tracking.tracker import Tracker
 from .volume.moving import MovingVolume
@@ -56,8 +58,8 @@ class ExplicitPipeline:
     frames: list[TrackedFrame] = field(default_factory=list)
     good_poses: deque = field(default_factory=lambda: deque(maxlen=2))
     """The last two well-tracked poses (the start of the next search)."""
-    ground_truth: bool = False
-    """Fuse at the ground-truth poses instead of tracking."""
+    pose_source: PoseSource = field(default_factory=PoseSource)
+    """Where the poses come from: tracked (the default), or known (ground truth or given) and fused at."""
     coarse_correction: np.ndarray = field(default_factory=lambda: np.eye(4))
     """Left-multiplied onto a keyframe's pose when it is fused into the coarse grid (BA's latest
     correction, set by the backend; the fine and moving volumes keep the frontend pose)."""
@@ -66,12 +68,13 @@ class ExplicitPipeline:
     index (frames that had any)."""
 
     @classmethod
-    def from_config(cls, cfg: Config, ground_truth: bool = False, fine: bool = True) -> "ExplicitPipeline":
-        """The pipeline of ``cfg``; ``fine``: keep the fine fusion volume (the explicit mesh)."""
+    def from_config(cls, cfg: Config, pose_source: PoseSource | None = None, fine: bool = True) -> "ExplicitPipeline":
+        """The pipeline of ``cfg`` (tracking unless ``pose_source`` knows the poses); ``fine``: keep the
+        fine fusion volume (the explicit mesh)."""
         sigma = cfg.sensor.depth_sigma if cfg.tracking.noise_weights else (0.0, 0.0, 0.0)
         # a nearest-voxel lookup is off by up to half a voxel: a uniform error of sd voxel / sqrt(12)
         tracker = Tracker(cfg.tracking, depth_sigma=sigma, map_sigma=cfg.moving_volume.voxel_size / math.sqrt(12))
-        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), tracker, ground_truth=ground_truth)
+        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), tracker, pose_source=pose_source or PoseSource())
 
     def _initial_pose(self) -> np.ndarray:
         last = self.good_poses[-1]
@@ -91,8 +94,8 @@ class ExplicitPipeline:
         """Track ``frame`` (the first one is placed at its ground truth or the identity) and fuse it."""
         t0 = time.perf_counter()
         frame = self.in_range(frame)
-        if self.ground_truth:
-            return self._fuse_at_ground_truth(frame)
+        if not self.pose_source.tracks:
+            return self._fuse_at_known_pose(frame)
         if self.moving is None:  # no map yet: the first frame with depth starts it
             pose = frame.gt_pose if frame.gt_pose is not None else np.eye(4)
             valid = int((frame.depth > 0).sum())
@@ -124,7 +127,7 @@ class ExplicitPipeline:
     @property
     def lost_since(self) -> int | None:
         """Index of the first frame of the current tracking loss (the last frames all flagged), else None."""
-        if self.ground_truth or not self.frames or self.frames[-1].ok:
+        if not self.pose_source.tracks or not self.frames or self.frames[-1].ok:
             return None
         k = len(self.frames) - 1
         while k > 0 and not self.frames[k - 1].ok:
@@ -144,8 +147,8 @@ class ExplicitPipeline:
             s = (lost.timestamp - before.timestamp) / span if span > 0 else 0.0
             lost.pose = interpolate_pose(before.pose, recovered.pose, float(np.clip(s, 0.0, 1.0)))
 
-    def _fuse_at_ground_truth(self, frame: Frame) -> TrackedFrame:
-        pose = frame.gt_pose
+    def _fuse_at_known_pose(self, frame: Frame) -> TrackedFrame:
+        pose = self.pose_source.pose_of(frame)
         ok = pose is not None
         if ok:
             self.fusion.add(frame, pose, self.coarse_correction @ pose)

@@ -60,70 +60,182 @@ class RunLock:
             self._file.close()
 
 
-def make_run_dir(out: Path | None, runs_root: Path = Path("runs"), *, force: bool = False,
-                 inputs: Iterable[Path] = ()) -> tuple[Path, RunLock]:
-    """Create and lock the folder of a new run: ``out``, or a new timestamped folder under ``runs_root``.
+class RunFolder:
+    """The folder of one run and what it holds: ``run.json`` (what the run read), ``config.yaml``, the
+    trajectories and CSVs, the meshes, the mapping state and the checkpoint.
 
-    A folder belongs to one run: ``out`` must be new or empty; ``force`` empties a previous run's folder
-    (one with run.json) first, and nothing else.
-
-    Args:
-        inputs: the sequence's folders; ``out`` may not be one of them (its files would overwrite the
-            sequence's own, e.g. a Replica scene's traj.txt).
-
-    Raises:
-        UserError: ``out`` is a file, one of ``inputs``, not empty (without ``force``), not a run folder
-            (with ``force``), written by another process, or cannot be created.
+    Made by :meth:`create` (a new run) or :meth:`open` (an existing one); a folder opened for writing holds
+    its lock (:class:`RunLock`) until :meth:`release`.
     """
-    if out is None:
-        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        out = runs_root / stamp
-        n = 1
-        while out.exists():
-            n += 1
-            out = runs_root / f"{stamp}-{n}"
-    if out.exists() and not out.is_dir():
-        raise UserError("output path exists and is not a folder", path=out)
-    if any(out.resolve() == Path(folder).resolve() for folder in inputs):
-        raise UserError("the output folder is the sequence's own folder, whose files the run's would "
-                        "overwrite; choose another --out", path=out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"cannot create the output folder ({e.strerror})", path=out) from None
-    lock = RunLock(out)
-    present = [p for p in out.iterdir() if p.name != LOCK]
-    if present and not force:
-        lock.release()
-        resume = f"continue it with fuse --resume {out}, or " if (out / CHECKPOINT).is_file() else ""
-        raise UserError(f"the output folder is not empty; {resume}pass --force to replace the run in it, or "
-                        "choose another --out", path=out)
-    if present and not (out / RECORD).is_file():
-        lock.release()
-        raise UserError(f"the output folder holds files but no {RECORD}: --force replaces only a run folder; "
-                        "choose another --out", path=out)
-    for p in present:
-        shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
-    return out, lock
 
+    TRAJECTORY = "traj.txt"
+    FRONTEND_TRAJECTORY = "traj_frontend.txt"
+    MESH = "mesh.ply"
+    COARSE_MESH = "mesh_coarse.ply"
+    CONFIG = "config.yaml"
+    RESIDUAL_STATE = Path("checkpoint") / "residual.pt"
 
-def write_record(run: Path, sequence_path: Path, sequence_options: dict[str, Any], fingerprint: str,
-                 **settings: Any) -> str:
-    """Write ``run.json``: a new run id, the sequence (absolute path, reader options and
-    :meth:`~taichi_remix.io.frame.Sequence.fingerprint`) and the run's settings; returns the run id."""
-    run_id = uuid.uuid4().hex
-    record = {"run_id": run_id, "started": datetime.datetime.now().isoformat(timespec="seconds"),
-              "sequence": {"path": str(Path(sequence_path).resolve()), "options": sequence_options,
-                           "fingerprint": fingerprint},
-              **settings}
-    write_text_atomic(run / RECORD, json.dumps(record, indent=2, default=list) + "\n")
-    return run_id
+    def __init__(self, path: Path, lock: RunLock | None = None):
+        self.path = Path(path)
+        self.lock = lock
+        self._record: dict[str, Any] | None = None
 
+    @classmethod
+    def create(cls, out: Path | None, runs_root: Path = Path("runs"), *, force: bool = False,
+               inputs: Iterable[Path] = ()) -> RunFolder:
+        """Create and lock the folder of a new run: ``out``, or a new timestamped folder under ``runs_root``.
 
-def relocate_sequence(run: Path, record: dict[str, Any], sequence_path: Path) -> None:
-    """Point ``run.json`` (``record``, as read) at where the run's sequence lives now."""
-    record["sequence"]["path"] = str(Path(sequence_path).resolve())
-    write_text_atomic(run / RECORD, json.dumps(record, indent=2, default=list) + "\n")
+        A folder belongs to one run: ``out`` must be new or empty; ``force`` empties a previous run's
+        folder (one with run.json) first, and nothing else.
+
+        Args:
+            inputs: the sequence's folders; ``out`` may not be one of them (its files would overwrite the
+                sequence's own, e.g. a Replica scene's traj.txt).
+
+        Raises:
+            UserError: ``out`` is a file, one of ``inputs``, not empty (without ``force``), not a run
+                folder (with ``force``), written by another process, or cannot be created.
+        """
+        if out is None:
+            stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+            out = runs_root / stamp
+            n = 1
+            while out.exists():
+                n += 1
+                out = runs_root / f"{stamp}-{n}"
+        if out.exists() and not out.is_dir():
+            raise UserError("output path exists and is not a folder", path=out)
+        if any(out.resolve() == Path(folder).resolve() for folder in inputs):
+            raise UserError("the output folder is the sequence's own folder, whose files the run's would "
+                            "overwrite; choose another --out", path=out)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise UserError(f"cannot create the output folder ({e.strerror})", path=out) from None
+        lock = RunLock(out)
+        present = [p for p in out.iterdir() if p.name != LOCK]
+        if present and not force:
+            lock.release()
+            resume = f"continue it with fuse --resume {out}, or " if (out / CHECKPOINT).is_file() else ""
+            raise UserError(f"the output folder is not empty; {resume}pass --force to replace the run in it, "
+                            "or choose another --out", path=out)
+        if present and not (out / RECORD).is_file():
+            lock.release()
+            raise UserError(f"the output folder holds files but no {RECORD}: --force replaces only a run "
+                            "folder; choose another --out", path=out)
+        for p in present:
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        return cls(out, lock)
+
+    @classmethod
+    def open(cls, path: Path, write: bool = False) -> RunFolder:
+        """An existing run folder (its ``run.json`` read and checked); ``write``: locked for this process.
+
+        Raises:
+            UserError: no run folder there, an unreadable or invalid record, or (``write``) another
+                process writes it.
+        """
+        folder = cls(path)
+        folder.record  # noqa: B018 - read and checked now, before any work
+        if write:
+            folder.lock = RunLock(folder.path)
+        return folder
+
+    def release(self) -> None:
+        """Let go of the folder's lock (when this process holds it)."""
+        if self.lock is not None:
+            self.lock.release()
+
+    # ----- the record of what the run read ------------------------------------------------------------
+    @property
+    def record(self) -> dict[str, Any]:
+        """``run.json``, checked (:func:`read_record`)."""
+        if self._record is None:
+            self._record = read_record(self.path)
+        return self._record
+
+    def write_record(self, sequence_path: Path, sequence_options: dict[str, Any], fingerprint: str | None = None,
+                     **settings: Any) -> str:
+        """Write ``run.json``: a new run id, the sequence (absolute path, reader options and
+        :meth:`~taichi_remix.io.frame.Sequence.fingerprint`) and the run's settings; returns the run id."""
+        run_id = uuid.uuid4().hex
+        self._record = {"run_id": run_id, "started": datetime.datetime.now().isoformat(timespec="seconds"),
+                        "sequence": {"path": str(Path(sequence_path).resolve()), "options": sequence_options,
+                                     "fingerprint": fingerprint},
+                        **settings}
+        self._write_record()
+        return run_id
+
+    def relocate_sequence(self, sequence_path: Path) -> None:
+        """Point ``run.json`` at where the run's sequence lives now."""
+        self.record["sequence"]["path"] = str(Path(sequence_path).resolve())
+        self._write_record()
+
+    def _write_record(self) -> None:
+        write_text_atomic(self.path / RECORD, json.dumps(self._record, indent=2, default=list) + "\n")
+
+    def sequence_options(self) -> dict[str, Any]:
+        """The reader options the run recorded, as :func:`~taichi_remix.io.sequence.open_sequence` takes them."""
+        options = dict(self.record["sequence"]["options"])
+        if options.get("intrinsics") is not None:
+            options["intrinsics"] = tuple(options["intrinsics"])
+        return options
+
+    @property
+    def sequence_path(self) -> Path:
+        """Where the run's sequence was (``run.json``)."""
+        return Path(self.record["sequence"]["path"])
+
+    # ----- config and checkpoint -------------------------------------------------------------------------
+    def write_config(self, cfg: Config, header: str = "") -> None:
+        """Write ``config.yaml``: the resolved config, every value with its meaning."""
+        from .config_files import write_config
+
+        write_config(cfg, self.path / self.CONFIG, header=header)
+
+    def config(self) -> Config:
+        """The run's config, read back from ``config.yaml``."""
+        from .config_files import load_config
+
+        return load_config(config=self.path / self.CONFIG)
+
+    @property
+    def checkpoint(self) -> Path:
+        """Where the run's whole state is checkpointed (:data:`CHECKPOINT`)."""
+        return self.path / CHECKPOINT
+
+    # ----- outputs ----------------------------------------------------------------------------------------
+    def save_progress(self, recon: Reconstruction) -> list[str]:
+        """Write what the frames so far give: both trajectories, ``timings.csv``, ``profile.csv`` and, when
+        tracking, ``tracking.csv``; returns the names written."""
+        from .io.trajectory import write_tum
+        from .profiling import PROFILE
+
+        write_tum(self.path / self.TRAJECTORY, recon.timestamps, recon.poses)
+        write_tum(self.path / self.FRONTEND_TRAJECTORY, recon.timestamps, recon.frontend_poses)
+        texts = {"timings.csv": recon.frontend.fusion.timings_csv(), "profile.csv": PROFILE.csv()}
+        if recon.pose_source.tracks:
+            texts["tracking.csv"] = recon.frontend.tracking_csv()
+        for name, text in texts.items():
+            write_text_atomic(self.path / name, text)
+        return [self.TRAJECTORY, self.FRONTEND_TRAJECTORY, *texts]
+
+    def save_outputs(self, recon: Reconstruction) -> dict[str, Any]:
+        """Write every output of a finished run: :meth:`save_progress`, ``mesh.ply``
+        (:meth:`~taichi_remix.slam.Reconstruction.mesh`), ``mesh_coarse.ply`` and, with the mixed field,
+        ``mapping.csv`` and the mapping state; returns {name: what it holds} (meshes: their
+        :class:`~taichi_remix.volume.mesh.Mesh`)."""
+        written: dict[str, Any] = {name: None for name in self.save_progress(recon)}
+        mesh = recon.mesh()
+        mesh.save(self.path / self.MESH)
+        coarse = recon.coarse_mesh()
+        coarse.save(self.path / self.COARSE_MESH)
+        written |= {self.MESH: mesh, self.COARSE_MESH: coarse}
+        if recon.mesh_source == "mixed":
+            recon.backend.save(self.path / self.RESIDUAL_STATE)
+            write_text_atomic(self.path / "mapping.csv", recon.backend.csv())
+            written |= {"mapping.csv": None, str(self.RESIDUAL_STATE): None}
+        return written
 
 
 def read_record(run: Path) -> dict[str, Any]:

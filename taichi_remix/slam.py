@@ -37,13 +37,16 @@ import numpy as np
 import torch
 
 from . import __version__
-from .backend import TAICHI_LOCK
+from .backend import TAICHI_LOCK, current_backend, init_backend
 from .config import Config
 from .errors import UserError
 from .io.atomic import atomic_path
 from .io.frame import Frame
 from .pipeline import ExplicitPipeline, TrackedFrame
+from .pose_source import PoseSource
 from .profiling import section
+from .result import RunResult
+from .volume.mesh import Mesh, extract_mesh
 
 if TYPE_CHECKING:
     from .mapping.online import Activity
@@ -62,19 +65,27 @@ class Progress:
 class Reconstruction:
     """One run's frontend and (optional) backend.
 
+    Taichi is initialised first (:func:`~taichi_remix.backend.init_backend` with its defaults) unless it is
+    already.
+
     Args:
         cfg: the run's config.
-        ground_truth: fuse at ground-truth poses instead of tracking (``fuse --poses gt``).
+        poses: where the poses come from: ``"tracked"`` (the default), ``"gt"`` (the sequence's ground
+            truth, ``fuse --poses gt``), an [N, 4, 4] array of camera-to-world poses by frame index, or a
+            :class:`~taichi_remix.pose_source.PoseSource`.
         residual: learn the mixed field (and run BA, unless ``ba.mode`` is none); None follows
             ``residual.enabled``.
         threaded: run the backend in a worker thread; None follows ``not system.deterministic``.
     """
 
-    def __init__(self, cfg: Config, ground_truth: bool = False, residual: bool | None = None,
+    def __init__(self, cfg: Config, poses: PoseSource | str | np.ndarray = "tracked", residual: bool | None = None,
                  threaded: bool | None = None):
+        if current_backend() is None:
+            init_backend()
         self.cfg = cfg
+        self.pose_source = PoseSource.of(poses)
         self.residual = cfg.residual.enabled if residual is None else bool(residual)
-        self.frontend = ExplicitPipeline.from_config(cfg, ground_truth=ground_truth, fine=not self.residual)
+        self.frontend = ExplicitPipeline.from_config(cfg, self.pose_source, fine=not self.residual)
         self.threaded = (not cfg.system.deterministic) if threaded is None else bool(threaded)
         self.backend = None
         if self.residual:
@@ -119,8 +130,9 @@ class Reconstruction:
 
     def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None,
             checkpoint: str | os.PathLike | None = None, should_stop: Callable[[], bool] | None = None,
-            on_backend: Callable[[Activity | None], None] | None = None) -> bool:
-        """Process every frame (calling ``progress`` after each), then :meth:`finish`.
+            on_backend: Callable[[Activity | None], None] | None = None) -> RunResult:
+        """Process every frame (a :class:`~taichi_remix.io.frame.Sequence` or any iterable of frames;
+        calling ``progress`` after each), then :meth:`finish`.
 
         Args:
             checkpoint: write :meth:`checkpoint` there every ``system.checkpoint_every`` keyframes
@@ -133,8 +145,9 @@ class Reconstruction:
                 :data:`WAIT_REPORT_S` while the frontend waits for it, and before each final-pass step.
 
         Returns:
-            False when ``should_stop`` stopped the run, else True. On an error the worker is stopped
-            without the final mapping pass and the error propagates.
+            The run's :class:`~taichi_remix.result.RunResult` (``finished`` False when ``should_stop``
+            stopped it). On an error the worker is stopped without the final mapping pass and the error
+            propagates.
         """
         every = self.cfg.system.checkpoint_every * self.cfg.mapping.keyframe_every if checkpoint else 0
         seconds = self.cfg.system.checkpoint_seconds if checkpoint else 0.0
@@ -149,7 +162,7 @@ class Reconstruction:
                     if checkpoint is not None:
                         self.checkpoint(checkpoint)
                     self.stop()
-                    return False
+                    return self.result(finished=False)
                 if (every > 0 and self.next_frame % every == 0) or \
                         (seconds > 0 and time.perf_counter() - last >= seconds):
                     self.checkpoint(checkpoint)
@@ -160,7 +173,37 @@ class Reconstruction:
         finally:
             self.on_backend = None
         self.finish(on_backend, should_stop)
-        return True
+        return self.result()
+
+    def result(self, finished: bool = True) -> RunResult:
+        """What the run has produced so far (:meth:`run` returns it)."""
+        busy = self.backend.busy_s if self.backend is not None else 0.0
+        return RunResult(finished, self.timestamps, self.poses, self.frontend_poses, list(self.frontend.frames),
+                         self.wall_s, self.frontend_s, busy, self)
+
+    @property
+    def mesh_source(self) -> str:
+        """What :meth:`mesh` meshes: ``mixed`` (the residual ran), ``fine`` (the fine TSDF volume, residual
+        off) or ``coarse`` (the residual never started: no keyframe was mapped)."""
+        if self.backend is not None and self.backend.field is not None:
+            return "mixed"
+        return "fine" if self.frontend.fusion.fine is not None else "coarse"
+
+    def mesh(self) -> Mesh:
+        """The run's mesh (``mesh.ply``), from :attr:`mesh_source`: the mixed field trimmed to what the
+        keyframes support, the fine TSDF volume, or the coarse grid."""
+        source = self.mesh_source
+        with section("mesh"), TAICHI_LOCK:
+            if source == "mixed":
+                from .mapping.mesh import mixed_mesh
+
+                return mixed_mesh(self.backend.field)
+            return extract_mesh(self.frontend.fusion.fine if source == "fine" else self.frontend.fusion.coarse.volume)
+
+    def coarse_mesh(self) -> Mesh:
+        """The coarse grid's mesh (``mesh_coarse.ply``)."""
+        with TAICHI_LOCK:
+            return extract_mesh(self.frontend.fusion.coarse.volume)
 
     @property
     def next_frame(self) -> int:

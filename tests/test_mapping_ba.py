@@ -1,7 +1,6 @@
 """Bundle adjustment: the index normalisation keeps poses when it rescales, and residual BA removes
 much of a drift injected into the poses of a synthetic sequence."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -45,8 +44,8 @@ def test_outgrowing_the_index_horizon_moves_no_keyframe():
 
 
 def _drifted(frames, per_frame):
-    """Frames whose ground-truth pose carries a drift growing by ``per_frame`` (camera frame) each frame."""
-    return [dataclasses.replace(f, gt_pose=f.gt_pose @ np.linalg.matrix_power(per_frame, f.index)) for f in frames]
+    """[N, 4, 4] the frames' ground-truth poses with a drift growing by ``per_frame`` (camera frame) each frame."""
+    return np.array([f.gt_pose @ np.linalg.matrix_power(per_frame, f.index) for f in frames])
 
 
 def test_residual_ba_reduces_an_injected_drift(tmp_path, taichi_release_backend):
@@ -60,14 +59,14 @@ def test_residual_ba_reduces_an_injected_drift(tmp_path, taichi_release_backend)
     stamps = np.array([f.timestamp for f in frames])
     drift = se3_exp(np.array([0.002, 0.0, 0.001, 0.0, 0.0015, 0.0]))  # 2.2 mm and 0.09 deg per frame
     drifted = _drifted(frames, drift)
-    before = ate(stamps, np.array([f.gt_pose for f in drifted]), stamps, truth).rmse
+    before = ate(stamps, drifted, stamps, truth).rmse
     cfg = load_config(config="synthetic", overrides=[
         "mapping.warmup_iterations=100", "mapping.iterations=10", "ba.iterations=10",
         "mapping.rays_per_step=1024", "mapping.current_frame_rays=128", "ba.mode=rba",
         "mapping.final_iterations=0"])
-    recon = Reconstruction(cfg, ground_truth=True, threaded=False)
-    recon.run(drifted)
-    np.testing.assert_allclose(recon.frontend_poses, [f.gt_pose for f in drifted])  # traj_frontend.txt
-    after = ate(stamps, recon.poses, stamps, truth).rmse
+    recon = Reconstruction(cfg, drifted, threaded=False)  # fused at the given poses
+    result = recon.run(frames)
+    np.testing.assert_allclose(result.frontend_poses, drifted)  # traj_frontend.txt
+    after = ate(stamps, result.poses, stamps, truth).rmse
     print(f"injected drift: ATE {100 * before:.2f} cm, after residual BA {100 * after:.2f} cm")
     assert after < 0.7 * before  # measured: 2.57 -> 1.57 cm (k = 2 on the same data: bench/ablation_ba.py)

@@ -15,6 +15,7 @@ i.e. towards the cameras that saw the surface.
 """
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from skimage.measure import marching_cubes
@@ -39,6 +40,12 @@ class Mesh:
     """[V, 3] float32 RGB in [0, 1], or None."""
     normals: np.ndarray | None = None
     """[V, 3] float32 unit normals pointing to the observed (free) side, or None."""
+
+    def save(self, path: str | Path) -> None:
+        """Write the mesh as a binary PLY with its colours and normals, atomically."""
+        from ..io.mesh import write_ply
+
+        write_ply(path, self.vertices, self.faces, self.colors, self.normals)
 
     def subset(self, faces: np.ndarray) -> "Mesh":
         """The mesh of the faces selected by the bool mask ``faces`` [F], its unused vertices dropped."""

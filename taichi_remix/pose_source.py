@@ -1,0 +1,63 @@
+"""Where a run's camera poses come from: tracked against the map, the sequence's ground truth, or given."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from .errors import UserError
+
+if TYPE_CHECKING:
+    from .io.frame import Frame
+
+PoseKind = Literal["tracked", "gt", "given"]
+
+
+@dataclass(frozen=True, eq=False)
+class PoseSource:
+    """The poses a run fuses its frames at.
+
+    ``tracked`` (the default) tracks every frame against the moving volume; ``gt`` fuses each frame at its
+    ground-truth pose (``fuse --poses gt``); ``given`` at ``poses[frame.index]``, camera-to-world, metres
+    (a frame whose row holds a NaN has no pose). A frame without a known pose is reported and not fused.
+    """
+
+    kind: PoseKind = "tracked"
+    poses: np.ndarray | None = None
+    """[N, 4, 4] the given poses, by frame index (``given`` only)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("tracked", "gt", "given"):
+            raise UserError(f"unknown pose source '{self.kind}' (choose tracked, gt or given poses)")
+        if (self.kind == "given") != (self.poses is not None):
+            raise UserError("given poses need the poses, and only they do")
+        if self.poses is not None:
+            poses = np.asarray(self.poses, dtype=np.float64)
+            if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+                raise UserError(f"given poses must be an [N, 4, 4] array, got shape {poses.shape}")
+            object.__setattr__(self, "poses", poses)
+
+    @classmethod
+    def of(cls, value: PoseSource | str | np.ndarray) -> PoseSource:
+        """``value`` as a pose source: one already, ``"tracked"``/``"gt"``, or an [N, 4, 4] array of poses."""
+        if isinstance(value, PoseSource):
+            return value
+        if isinstance(value, str):
+            return cls(value)  # type: ignore[arg-type]
+        return cls("given", value)
+
+    @property
+    def tracks(self) -> bool:
+        """Whether the run tracks its frames (else it fuses them at known poses)."""
+        return self.kind == "tracked"
+
+    def pose_of(self, frame: Frame) -> np.ndarray | None:
+        """The known pose of ``frame`` (None: it has none; always None when tracking)."""
+        if self.kind == "gt":
+            return frame.gt_pose
+        if self.kind == "given" and frame.index < len(self.poses):
+            pose = self.poses[frame.index]
+            return pose if np.isfinite(pose).all() else None
+        return None

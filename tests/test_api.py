@@ -1,0 +1,74 @@
+"""The Python API: ``import taichi_remix as tr; tr.Reconstruction(tr.load_config(...)).run(tr.open_sequence(...))``."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from small_runs import SMALL_SEARCH
+
+import taichi_remix as tr
+from taichi_remix.errors import UserError
+from taichi_remix.synth import generate, rebuild_scene
+
+FRAMES = 8
+SMALL = [item for item in SMALL_SEARCH if item != "--set"]  # the same overrides as key=value items
+
+
+@pytest.fixture(scope="module")
+def seq_path(tmp_path_factory):
+    return generate(tmp_path_factory.mktemp("api") / "seq", frames=FRAMES, width=64, height=48)
+
+
+def small_config(**extra):
+    return tr.load_config("lite", "synthetic_exact", [*SMALL, "residual.enabled=false",
+                                                      *(f"{k.replace('__', '.')}={v}" for k, v in extra.items())])
+
+
+def test_importing_the_package_loads_neither_taichi_nor_torch():
+    code = ("import sys, taichi_remix as tr; tr.PoseSource; "
+            "assert not {'taichi', 'torch'} & set(sys.modules), sorted({'taichi', 'torch'} & set(sys.modules))")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    with pytest.raises(AttributeError, match="no attribute 'track'"):
+        tr.track  # noqa: B018
+
+
+@pytest.mark.forked
+def test_a_tracked_run_returns_its_trajectory_health_timings_and_meshes(seq_path, taichi_release_backend):
+    seq = tr.open_sequence(seq_path)
+    result = tr.Reconstruction(small_config()).run(seq)
+    truth = np.array([r.gt_pose for r in seq.records])
+    assert result.finished and len(result.poses) == len(result.tracking) == FRAMES and result.flagged == []
+    np.testing.assert_array_equal(result.timestamps, seq.timestamps)
+    assert tr.ate(result.timestamps, result.poses, seq.timestamps, truth).rmse < 0.01
+    assert result.wall_s > 0 and 0 < result.tracking_s <= result.wall_s and result.mapping_s == 0
+    assert result.reconstruction.mesh_source == "fine" and result.frames_per_s > 0
+    mesh = result.mesh
+    assert mesh is result.mesh and len(mesh.faces) > 1000 and mesh.normals is not None  # extracted once
+    error = np.abs(rebuild_scene(seq_path).sdf(mesh.vertices))
+    assert np.median(error) < 0.004 and error.mean() < 0.008  # measured 2.6 and 5.2 mm (2 cm voxels, 64x48)
+    assert len(result.coarse_mesh.faces) > 0
+
+
+@pytest.mark.forked
+def test_given_poses_are_fused_at_and_a_frame_without_one_is_not(seq_path, taichi_release_backend):
+    seq = tr.open_sequence(seq_path)
+    given = np.array([r.gt_pose for r in seq.records])
+    given[0, :3, 3] += 0.5  # a pose no tracker would find: the run must use it as given
+    given[3] = np.nan  # no pose for frame 3
+    result = tr.Reconstruction(small_config(), poses=given).run(seq)
+    assert result.flagged == [3] and not result.tracking[3].ok
+    keep = [i for i in range(FRAMES) if i != 3]
+    np.testing.assert_allclose(result.frontend_poses[keep], given[keep])
+    stopped = tr.Reconstruction(small_config(), poses="gt").run(seq, should_stop=lambda: True)
+    assert not stopped.finished and len(stopped.poses) == 1
+
+
+@pytest.mark.parametrize("value, words", [("odometry", "unknown pose source 'odometry'"),
+                                          (np.eye(4), "must be an [N, 4, 4] array, got shape (4, 4)")])
+def test_a_bad_pose_source_is_a_one_line_error(value, words):
+    with pytest.raises(UserError) as err:
+        tr.PoseSource.of(value)
+    assert words in str(err.value)
+    with pytest.raises(UserError, match="given poses need the poses"):
+        tr.PoseSource("given")
