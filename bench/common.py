@@ -1,12 +1,23 @@
 """Helpers shared by the benchmarks: the cached synthetic sequences, a reference surface fused at the
 reference poses, and peak memory."""
 
+import importlib
 import os
 import resource
 import shutil
 import sys
 import tempfile
 from pathlib import Path
+
+
+def require_open3d() -> None:
+    """Exit with one line when the Open3D peer cannot be imported (a bench would otherwise end in a
+    worker's traceback): its wheels need ``pip install -e '.[bench]'`` and, on Debian, ``libusb-1.0-0``."""
+    try:
+        importlib.import_module("open3d")
+    except ImportError as e:
+        raise SystemExit(f"bench: Open3D, the peer, cannot be imported ({e}); pip install -e '.[bench]' and, on "
+                         "Debian, apt-get install libusb-1.0-0") from None
 
 
 def rss_mib() -> float:

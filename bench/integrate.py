@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import require_open3d
 
 
 def frames_of(seq_path: str, n: int):
@@ -115,6 +116,7 @@ def main() -> None:
     if args.only:
         child(args)
         return
+    require_open3d()
     with tempfile.TemporaryDirectory() as tmp:
         if args.seq is None:
             from taichi_remix.synth import generate

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import depth_cut, fused_reference, synthetic
+from common import depth_cut, fused_reference, require_open3d, synthetic
 
 BENCH = Path(__file__).resolve().parent
 
@@ -82,6 +82,7 @@ def main() -> None:
     ap.add_argument("--max-depth", type=float, default=6.0,
                     help="with a fused reference: depth cut-off of the sequence copy all systems read (metres)")
     args = ap.parse_args()
+    require_open3d()
 
     seq = args.seq or synthetic(args)
     out = Path(args.out or tempfile.mkdtemp(prefix="taichi-remix-online-")).resolve()

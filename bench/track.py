@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import rss_mib, synthetic
+from common import require_open3d, rss_mib, synthetic
 
 SKIP = 2
 """Tracked frames left out of the time statistics (kernels compile on the first tracked frame)."""
@@ -263,6 +263,7 @@ def main() -> None:
     if args.worker:
         worker(args)
         return
+    require_open3d()
 
     args.seq = args.seq or synthetic(args)
     if args.config is None:

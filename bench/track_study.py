@@ -25,7 +25,7 @@ import tempfile
 from pathlib import Path
 from types import SimpleNamespace
 
-from common import synthetic
+from common import require_open3d, synthetic
 
 HERE = Path(__file__).parent
 VARIANTS = {
@@ -93,6 +93,8 @@ def main() -> None:
     parser.add_argument("--no-open3d", action="store_true", help="skip the Open3D row")
     parser.add_argument("--json", help="write the table to this JSON file")
     args = parser.parse_args()
+    if not args.no_open3d:
+        require_open3d()
     variants = [parse_variant(v) for v in (args.variant or list(VARIANTS))]
     rows = {}
     for spec in args.seq or SEQUENCES:
