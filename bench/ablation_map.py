@@ -56,7 +56,7 @@ def main() -> None:
     db = KeyframeDatabase(cfg.mapping.keyframe_pixel_fraction, cfg.system.seed)
     frames = list(open_sequence(str(seq)))
     for f in frames:
-        if f.index % cfg.mapping.keyframe_every == 0:
+        if cfg.mapping.is_keyframe(f.index):
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
             db.add(f.depth, f.rgb, f.intrinsics, f.gt_pose, f.index)
     centre = frames[0].gt_pose[:3, 3]

@@ -50,7 +50,7 @@ def main() -> None:
     db = KeyframeDatabase(base.mapping.keyframe_pixel_fraction, base.system.seed)
     frames = list(open_sequence(seq))
     for f in frames:
-        if f.index % base.mapping.keyframe_every == 0:
+        if base.mapping.is_keyframe(f.index):
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
             db.add(f.depth, f.rgb, f.intrinsics, f.gt_pose, f.index)
 

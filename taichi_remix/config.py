@@ -174,7 +174,7 @@ class MappingConfig:
     """Online training of the residual from the keyframe database."""
 
     keyframe_every: int = 5
-    """Every K-th frame becomes a keyframe."""
+    """Every K-th frame becomes a keyframe (:meth:`is_keyframe`)."""
     keyframe_pixel_fraction: float = 0.05
     """Fraction of a keyframe's valid-depth pixels kept in the database."""
     map_every: int = 5
@@ -213,6 +213,11 @@ class MappingConfig:
     """Weight of the free-space loss in front of the band."""
     w_smooth: float = 1e-6
     """Weight of the hash-feature smoothness loss (1e-6 rooms to 1e-3 buildings)."""
+
+    def is_keyframe(self, index: int) -> bool:
+        """Whether frame ``index`` (its place in the sequence as read) is a keyframe: the one rule the
+        coarse grid's fusion, the keyframe database and the benches follow."""
+        return index % self.keyframe_every == 0
 
 
 @dataclass

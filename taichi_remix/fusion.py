@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import Config
+from .config import Config, MappingConfig
 from .io.frame import Frame
 from .profiling import section
 from .volume.coarse import CoarseGrid
@@ -39,7 +39,8 @@ class KnownPoseFusion:
     fine: SparseVolume | None
     """The fine fusion volume, or None when the run does not keep one."""
     coarse: CoarseGrid
-    keyframe_every: int
+    mapping: MappingConfig
+    """Says which frames are keyframes (fused into the coarse grid)."""
     timings: list[FrameTiming] = field(default_factory=list)
 
     @classmethod
@@ -47,7 +48,7 @@ class KnownPoseFusion:
         mv = cfg.moving_volume
         volume = SparseVolume(mv.voxel_size, mv.trunc_voxels * mv.voxel_size, mv.max_weight,
                               extent=(FINE_EXTENT,) * 3, with_color=True) if fine else None
-        return cls(volume, CoarseGrid(cfg.coarse), cfg.mapping.keyframe_every)
+        return cls(volume, CoarseGrid(cfg.coarse), cfg.mapping)
 
     def add(self, frame: Frame, pose: np.ndarray, coarse_pose: np.ndarray | None = None) -> None:
         """Fuse ``frame`` at camera-to-world ``pose`` (into the coarse grid too when it is a keyframe, at
@@ -57,7 +58,7 @@ class KnownPoseFusion:
             with section("fine volume"):
                 self.fine.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
         t1 = time.perf_counter()
-        if frame.index % self.keyframe_every == 0:
+        if self.mapping.is_keyframe(frame.index):
             with section("coarse grid"):
                 self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics,
                                       pose if coarse_pose is None else coarse_pose)

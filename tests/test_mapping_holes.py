@@ -66,7 +66,7 @@ def test_the_mixed_mesh_covers_a_hole_the_fusion_meshes_leave_open(tmp_path):
     mapping = OnlineMap(cfg, coarse)
     for f in blanked:
         fine.integrate(f.depth, f.rgb, f.intrinsics, f.gt_pose)
-        if f.index % cfg.mapping.keyframe_every == 0:
+        if cfg.mapping.is_keyframe(f.index):
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
         mapping.on_frame(f, f.gt_pose, f.gt_pose)
     mapping.mapper.threads = 1

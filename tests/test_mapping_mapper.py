@@ -36,7 +36,7 @@ def test_mapping_lowers_the_loss_and_the_mixed_mesh_beats_the_coarse_one(tmp_pat
     mapping = OnlineMap(cfg, coarse)
     frames = list(open_sequence(str(seq)))
     for f in frames:
-        if f.index % cfg.mapping.keyframe_every == 0:
+        if cfg.mapping.is_keyframe(f.index):
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
         mapping.on_frame(f, f.gt_pose, f.gt_pose)
     assert len(mapping.keyframes) == 4 and mapping.mapper.steps == 0

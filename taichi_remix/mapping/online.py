@@ -93,9 +93,6 @@ class OnlineMap:
         """Set while the frontend waits for this backend: the next steps use every torch thread instead of
         ``threads`` (on 2 cores a warm-up at 1 thread left the other core idle for minutes)."""
 
-    def is_keyframe(self, index: int) -> bool:
-        return index % self.cfg.mapping.keyframe_every == 0
-
     def on_frame(self, frame, frontend_pose: np.ndarray, map_pose: np.ndarray) -> dict[str, float] | None:
         """Take in a fused frame: its frontend pose, and ``map_pose`` (the pose it was fused into the
         coarse grid at: ``correction @ frontend_pose``). Returns the last step's losses when steps ran."""
@@ -107,7 +104,7 @@ class OnlineMap:
 
     def _on_frame(self, frame, frontend_pose, map_pose):
         m = self.cfg.mapping
-        if self.is_keyframe(frame.index):
+        if self.cfg.mapping.is_keyframe(frame.index):
             self.keyframes.add(frame.depth, frame.rgb, frame.intrinsics, map_pose, frame.index)
             self.frontend.append(np.array(frontend_pose, dtype=np.float64))
         if self.mapper is None:
