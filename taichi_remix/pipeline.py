@@ -91,9 +91,13 @@ class ExplicitPipeline:
         return frame
 
     def process(self, frame: Frame) -> TrackedFrame:
-        """Track ``frame`` (the first one is placed at its ground truth or the identity) and fuse it."""
+        """Track ``frame`` (the first one is placed at its ground truth or the identity) and fuse it, once its
+        depth is cut to the sensor's range (:meth:`in_range`)."""
+        return self.track_and_fuse(self.in_range(frame))
+
+    def track_and_fuse(self, frame: Frame) -> TrackedFrame:
+        """:meth:`process` of a frame already cut to the sensor's range."""
         t0 = time.perf_counter()
-        frame = self.in_range(frame)
         if not self.pose_source.tracks:
             return self._fuse_at_known_pose(frame)
         if self.moving is None:  # no map yet: the first frame with depth starts it

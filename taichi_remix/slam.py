@@ -83,9 +83,8 @@ class Reconstruction:
         if current_backend() is None:
             init_backend()
         self.cfg = cfg
-        self.pose_source = PoseSource.of(poses)
         self.residual = cfg.residual.enabled if residual is None else bool(residual)
-        self.frontend = ExplicitPipeline.from_config(cfg, self.pose_source, fine=not self.residual)
+        self.frontend = ExplicitPipeline.from_config(cfg, PoseSource.of(poses), fine=not self.residual)
         self.threaded = (not cfg.system.deterministic) if threaded is None else bool(threaded)
         self.backend = None
         if self.residual:
@@ -115,7 +114,7 @@ class Reconstruction:
         with TAICHI_LOCK:
             if self.backend is not None:
                 self.frontend.coarse_correction = self.backend.correction
-            tracked = self.frontend.process(frame)
+            tracked = self.frontend.track_and_fuse(frame)
         self.frontend_s += time.perf_counter() - t0
         losses = None
         if self.backend is not None and tracked.ok:
@@ -180,6 +179,11 @@ class Reconstruction:
         busy = self.backend.busy_s if self.backend is not None else 0.0
         return RunResult(finished, self.timestamps, self.poses, self.frontend_poses, list(self.frontend.frames),
                          self.wall_s, self.frontend_s, busy, self)
+
+    @property
+    def pose_source(self) -> PoseSource:
+        """Where the run's poses come from (the frontend's)."""
+        return self.frontend.pose_source
 
     @property
     def mesh_source(self) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -37,3 +38,27 @@ def taichi_release_backend():
 
     arch = os.environ.get("TAICHI_REMIX_TEST_ARCH", "cpu")
     return init_backend(arch, threads=int(os.environ.get("TAICHI_REMIX_TEST_THREADS", "2")), debug=False)
+
+
+# ----- the CLI catalogue of mistakes (test_bad_input.py, test_run_faults.py; helpers in cli_catalogue.py)
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory) -> Path:
+    """The catalogue's tiny synthetic sequence, written once per module."""
+    from cli_catalogue import tiny_sequence
+
+    return tiny_sequence(tmp_path_factory.mktemp("synth") / "seq")
+
+
+@pytest.fixture
+def seq(synthetic, tmp_path) -> Path:
+    """A fresh copy of the catalogue's tiny synthetic TUM-layout sequence, to break."""
+    return Path(shutil.copytree(synthetic, tmp_path / "seq"))
+
+
+@pytest.fixture
+def no_taichi(monkeypatch):
+    """Fail the test if the command starts Taichi: these mistakes are found before any work starts."""
+    def refuse(*args, **kwargs):
+        raise AssertionError("the command started Taichi before reporting the mistake")
+
+    monkeypatch.setattr("taichi_remix.backend.init_backend", refuse)
