@@ -93,6 +93,28 @@ def test_trilinear_values_match_numpy(volume):
     np.testing.assert_allclose(t32.numpy(), tsdf.numpy(), atol=1e-4)
 
 
+def test_the_value_only_trilinear_read_matches_numpy(volume):
+    import taichi as ti
+
+    from taichi_remix.volume.query import trilinear_value
+
+    @ti.kernel
+    def read(vol: ti.template(), points: ti.types.ndarray(), tsdf: ti.types.ndarray(), valid: ti.types.ndarray()):
+        for i in range(points.shape[0]):
+            ok, value = trilinear_value(vol, ti.Vector([points[i, 0], points[i, 1], points[i, 2]], dt=ti.f32))
+            valid[i] = ok
+            tsdf[i] = value
+
+    pts = sample_points(seed=3)
+    tsdf, valid = np.zeros(len(pts), np.float32), np.zeros(len(pts), np.int32)
+    read(volume, pts.astype(np.float32), tsdf, valid)
+    ref = reference_trilinear(volume.export_blocks(), volume.voxel_size, pts.astype(np.float32).astype(np.float64))
+    ref_valid = np.array([r[0] for r in ref])
+    assert 0.2 < ref_valid.mean() < 1.0
+    np.testing.assert_array_equal(valid.astype(bool), ref_valid)
+    np.testing.assert_allclose(tsdf, [r[1] for r in ref], atol=1e-5)  # 1 where not valid, as query says
+
+
 def test_gradients_flow_to_points_gradcheck(volume):
     from taichi_remix.volume.query import query
 

@@ -66,6 +66,18 @@ def test_raycast_depth_of_a_sphere_from_a_new_view(sphere_volume):
     assert view.rgb[both].max() > 0.1
 
 
+def test_a_view_of_no_block_renders_nothing(sphere_volume):
+    from taichi_remix.volume.raycast import raycast
+
+    away = orbit_poses(3)[1] @ make_pose(so3_exp(np.array([0.0, np.pi, 0.0])), np.zeros(3))  # looking away
+    view = raycast(sphere_volume, CAMERA, away)
+    assert not view.depth.any() and not view.rgb.any() and not view.normals.any()
+    # a surface nearer than the rays' start is not seen either
+    pose = orbit_poses(3)[1]
+    view = raycast(sphere_volume, CAMERA, pose, near=1.6)
+    assert not view.depth.any()
+
+
 def test_mesh_of_a_sphere_lies_on_it(sphere_volume):
     from taichi_remix.volume.mesh import extract_mesh
 

@@ -97,9 +97,33 @@ def trilinear_over(vol: ti.template(), x, real: ti.template(), with_color: ti.te
 
 
 @ti.func
+def trilinear_value(vol: ti.template(), x):
+    """(valid, TSDF) of :func:`trilinear` at world point ``x`` (f32) without its gradient, a third less work."""
+    g = x * (1.0 / vol.voxel_size)
+    base = ti.floor(g, ti.i32)
+    f = g - base
+    tsdf = 0.0
+    valid = vol.in_window(vol.block_of(base)) and vol.in_window(vol.block_of(base + 1))  # a box of blocks
+    if valid:
+        for c in ti.static(range(8)):
+            off = ti.Vector([(c >> 2) & 1, (c >> 1) & 1, c & 1])
+            s = vol.slot(base + off)
+            w = 1.0
+            for a in ti.static(range(3)):
+                w *= f[a] if off[a] else 1.0 - f[a]
+            if vol.fields.weight[s] > 0:
+                tsdf += w * vol.fields.tsdf[s]
+            else:
+                valid = 0
+    if not valid:
+        tsdf = 1.0
+    return valid, tsdf
+
+
+@ti.func
 def trilinear_tsdf(vol: ti.template(), x):
     """(valid, TSDF) trilinear at world point ``x`` (f32), without gradients: from the 8-bit nearest codes
-    when the volume has them (the TSDF to within 1 / (2 * ``CODE_SCALE``)), else as :func:`trilinear`."""
+    when the volume has them (the TSDF to within 1 / (2 * ``CODE_SCALE``)), else :func:`trilinear_value`."""
     valid = 1
     tsdf = 0.0
     if ti.static(vol.nearest_codes):
@@ -118,7 +142,7 @@ def trilinear_tsdf(vol: ti.template(), x):
         if not valid:
             tsdf = 1.0
     else:
-        valid, tsdf, _grad, _rgb, _jac = trilinear(vol, x, ti.f32, False)
+        valid, tsdf = trilinear_value(vol, x)
     return valid, tsdf
 
 
@@ -244,4 +268,4 @@ def nearest(vol: SparseVolume, points: torch.Tensor) -> tuple[torch.Tensor, torc
 
 
 __all__ = ["TrilinearQuery", "nearest", "nearest_tsdf", "query", "query_with_gradients", "trilinear",
-           "trilinear_tsdf"]
+           "trilinear_tsdf", "trilinear_value"]

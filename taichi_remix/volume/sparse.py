@@ -308,10 +308,17 @@ class SparseVolume:
                     vf = fy * p.y / p.z + cy
                     u = ti.cast(ti.round(uf), ti.i32)
                     v = ti.cast(ti.round(vf), ti.i32)
+                    # The bilinear depth lies within a truncation of the nearest pixel's (it is taken only
+                    # where the four pixels do), so the nearest one decides alone for most voxels: none
+                    # where it is missing or far in front of the voxel, free space where far behind.
+                    d = 0.0
                     if 0 <= u < width and 0 <= v < height:
-                        d = _depth_at(depth, uf, vf, u, v, self.trunc)
+                        d = depth[v, u]
+                    if d > 0 and d - p.z >= -(BEHIND_BAND + 1.0) * self.trunc:
+                        if d - p.z <= 2.0 * self.trunc:
+                            d = _depth_at(depth, uf, vf, u, v, self.trunc)
                         sdf = d - p.z
-                        if d > 0 and sdf >= -BEHIND_BAND * self.trunc:
+                        if sdf >= -BEHIND_BAND * self.trunc:
                             obs = ti.min(1.0, ti.max(-1.0, sdf / self.trunc))
                             s = base_slot + local
                             self._fuse(s, obs, sign)
