@@ -14,7 +14,6 @@ reported (``ok`` false) and not fused.
 
 import math
 import time
-from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -56,7 +55,7 @@ class ExplicitPipeline:
     tracker: Tracker
     moving: MovingVolume | None = None
     frames: list[TrackedFrame] = field(default_factory=list)
-    good_poses: deque = field(default_factory=lambda: deque(maxlen=2))
+    good_poses: list[np.ndarray] = field(default_factory=list)
     """The last two well-tracked poses (the start of the next search)."""
     pose_source: PoseSource = field(default_factory=PoseSource)
     """Where the poses come from: tracked (the default), or known (ground truth or given) and fused at."""
@@ -118,7 +117,7 @@ class ExplicitPipeline:
         if tracked.ok:
             if self.lost_since is not None:
                 self._fill_gap(tracked)
-            self.good_poses.append(pose)
+            self.good_poses = (self.good_poses + [pose])[-2:]
             self.tracker.remember(frame, pose)
             with section("fusion"):
                 with section("moving volume"):

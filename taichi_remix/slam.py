@@ -15,7 +15,8 @@ computes without the GIL; :attr:`Reconstruction.overlap` measures how much.
 
 Checkpoints: :meth:`Reconstruction.checkpoint` pickles the whole run at a frame boundary (volumes as their
 blocks, networks, optimisers, keyframes, random generators, poses, the next frame's index) once the
-worker has caught up; :meth:`Reconstruction.restore` rebuilds it in a new process, and the run continues
+worker has caught up; :meth:`Reconstruction.restore` rebuilds it in a new process (reading only the types
+a checkpoint holds: :mod:`.checkpoint_file`), and the run continues
 from :attr:`Reconstruction.next_frame` as if it had never stopped (when deterministic: to float
 rounding; torch's CPU kernels are not always bitwise reproducible across processes).
 """
@@ -38,6 +39,7 @@ import torch
 
 from . import __version__
 from .backend import TAICHI_LOCK, current_backend, init_backend
+from .checkpoint_file import load_checkpoint
 from .config import Config
 from .errors import UserError
 from .io.atomic import atomic_path
@@ -246,12 +248,14 @@ class Reconstruction:
     def restore(cls, path: str | os.PathLike) -> "Reconstruction":
         """The run saved by :meth:`checkpoint` (Taichi must be initialised; the volumes are rebuilt).
 
+        The file is read without running code it names (:func:`~taichi_remix.checkpoint_file.load_checkpoint`).
+
         Raises:
-            UserError: written by another version of taichi-remix.
+            UserError: written by another version of taichi-remix, or naming code no checkpoint holds.
             ValueError: not a taichi-remix checkpoint of this format.
         """
         with TAICHI_LOCK:
-            state = torch.load(path, weights_only=False)
+            state = load_checkpoint(path)
         if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"not a taichi-remix checkpoint of version {CHECKPOINT_VERSION}")
         if state.get("package") != __version__:
@@ -323,7 +327,7 @@ class Reconstruction:
         return float(np.clip((self.frontend_s + self.backend.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 4
+CHECKPOINT_VERSION = 5
 CHECKPOINT_SPACE_MARGIN = 1.2
 """A checkpoint is written only with this many times the previous one's size free on its disk."""
 

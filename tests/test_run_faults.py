@@ -6,6 +6,7 @@ The cases run ``fuse`` on a tiny synthetic sequence with the residual off, each 
 initialises once per process), some through the console script itself.
 """
 
+import collections
 import errno
 import os
 import re
@@ -301,6 +302,35 @@ def test_resume_refuses_a_checkpoint_frames_or_version_not_of_its_run(seq, synth
     result = invoke("--arch", "cpu", "fuse", "--resume", mine, "--no-eval")
     assert_error(result.exit_code, result.stderr, str(checkpoint), "this is 99.0", alone=False)
     assert checkpoint.read_bytes() == saved  # nothing was overwritten by the refused resumes
+
+
+class _Payload:
+    """Unpickled by an ordinary unpickler, this creates ``path``: what a crafted checkpoint could do."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __reduce__(self):
+        return open, (str(self.path), "w")
+
+
+@pytest.mark.forked
+def test_resume_refuses_a_crafted_checkpoint_without_running_it(seq, tmp_path):
+    import torch
+
+    from taichi_remix.slam import CHECKPOINT_VERSION
+
+    run, marker = tmp_path / "run", tmp_path / "ran"
+    assert fuse(seq, run, "--poses", "gt", "--no-eval", "--set", "mapping.keyframe_every=1", "--set",
+                "system.checkpoint_every=1").exit_code == 0
+    checkpoint = run / "checkpoint" / "state.pt"
+    torch.save({"version": CHECKPOINT_VERSION, "reconstruction": _Payload(marker)}, checkpoint)
+    result = invoke("--arch", "cpu", "fuse", "--resume", run, "--no-eval")
+    assert_error(result.exit_code, result.stderr, str(checkpoint), "it would call io.open", alone=False)
+    assert not marker.exists()
+    torch.save({"version": CHECKPOINT_VERSION - 1, "queue": collections.deque([1])}, checkpoint)  # format 4 held deques
+    result = invoke("--arch", "cpu", "fuse", "--resume", run, "--no-eval")
+    assert_error(result.exit_code, result.stderr, str(checkpoint), "earlier taichi-remix", alone=False)
 
 
 @pytest.mark.parametrize("options, words", [({"stride": "2"}, "'stride' must be a whole number >= 1, got '2'"),

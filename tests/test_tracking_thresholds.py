@@ -18,11 +18,12 @@ def test_thresholds_follow_the_running_noise_floor(tmp_path):
     tracker = Tracker(cfg.tracking, template_cache=tmp_path)
     assert tracker.threshold(0.5) == pytest.approx(0.65)  # no frame tracked yet: the assumed floor 0.3
     for fit in (0.9, 0.56, 0.55, 0.57, 0.56, 0.58):  # a deep noisy room; the oldest value has left
-        tracker.recent_fitness.append(fit)
+        tracker.record_fitness(fit)
+    assert len(tracker.recent_fitness) == 5
     assert tracker.noise_floor() == pytest.approx(0.56)
     assert tracker.threshold(0.5) == pytest.approx(0.78)  # halfway from the floor to a misfit
-    tracker.recent_fitness.clear()
-    tracker.recent_fitness.extend([0.04] * 5)  # clean depth: about the old fixed 0.5
+    for _ in range(5):
+        tracker.record_fitness(0.04)  # clean depth: about the old fixed 0.5
     assert tracker.threshold(0.5) == pytest.approx(0.52)
 
 

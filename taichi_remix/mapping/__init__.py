@@ -4,6 +4,7 @@
 - `field`: :class:`MixedField` (coarse trilinear TSDF/RGB + residual network, differentiable in points).
 - `mapper`: :class:`Mapper` (one Adam step of the map over rays).
 - `ba`: :class:`BundleAdjuster` (one Adam step of the keyframe poses: residual pose MLP or free poses).
+- `optimiser_state`: :class:`OptimiserState` (mapper and BA pickle their optimisers as state_dicts).
 - `online`: :class:`OnlineMap` (the run's schedule: keyframes, mapping, BA, corrections, re-fusion).
 - `mesh`: :func:`mixed_mesh` (marching cubes near the coarse surface) and :func:`render_view`.
 """

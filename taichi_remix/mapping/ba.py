@@ -33,6 +33,7 @@ from ..nn.pose_mlp import FreePoses, PoseMLP
 from ..profiling import section
 from .field import MixedField, torch_threads
 from .keyframes import KeyframeDatabase, to_world
+from .optimiser_state import OptimiserState
 
 
 @contextlib.contextmanager
@@ -48,7 +49,7 @@ def frozen(module: torch.nn.Module | None):
             p.requires_grad_(True)
 
 
-class BundleAdjuster:
+class BundleAdjuster(OptimiserState):
     """Optimises the keyframe poses of ``keyframes`` against ``field`` (RBA or TBA, from ``cfg.ba``).
 
     Call :meth:`step` ``ba.iterations`` times per mapping call, then :meth:`corrected_poses` to read the
@@ -73,7 +74,7 @@ class BundleAdjuster:
         b = cfg.ba
         self.model: PoseMLP | FreePoses = (PoseMLP(b.hidden, b.layers, b.pose_scale) if self.mode == "rba"
                                            else FreePoses())
-        self.optimizer = self._optimizer()
+        self.optimizer = self._new_optimizer()
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.threads = threads
         self.horizon = max(2, int(b.index_horizon))
@@ -83,7 +84,7 @@ class BundleAdjuster:
         self.step_ms: list[float] = []
         self.last: dict[str, float] = {}
 
-    def _optimizer(self) -> torch.optim.Adam:
+    def _new_optimizer(self) -> torch.optim.Adam:
         lr = self.cfg.ba.lr if self.mode == "rba" else self.cfg.ba.tba_lr
         return torch.optim.Adam(self.model.parameters(), lr=lr, betas=tuple(self.cfg.mapping.betas))
 
@@ -94,7 +95,7 @@ class BundleAdjuster:
             self.model.zero_head()
         else:
             self.model.zero_()
-        self.optimizer = self._optimizer()
+        self.optimizer = self._new_optimizer()
 
     def sync(self) -> None:
         """Take in keyframes added since the last call (their database pose becomes their base pose)."""
@@ -104,7 +105,7 @@ class BundleAdjuster:
             while self.horizon < k:
                 self.horizon *= 2
             if isinstance(self.model, FreePoses) and self.model.reserve(self.horizon):
-                self.optimizer = self._optimizer()
+                self.optimizer = self._new_optimizer()
         if k > len(self.base):
             new = torch.stack([torch.as_tensor(self.keyframes.pose(i)) for i in range(len(self.base), k)])
             self.base = torch.cat([self.base, new])

@@ -14,11 +14,12 @@ from ..nn.mapper import mapping_loss
 from ..profiling import section
 from .field import MixedField, torch_threads
 from .keyframes import KeyframeDatabase, RayBatch, concat, sample_frame
+from .optimiser_state import OptimiserState
 
 WEIGHTS = ("w_rgb", "w_depth", "w_sdf", "w_fs", "w_smooth")
 
 
-class Mapper:
+class Mapper(OptimiserState):
     """Optimises ``field.network`` on rays of ``keyframes``.
 
     Args:
@@ -39,7 +40,7 @@ class Mapper:
         self.field = field
         self.keyframes = keyframes
         self.cfg = cfg
-        self.optimizer = torch.optim.Adam(field.network.parameters(), lr=cfg.lr, betas=tuple(cfg.betas))
+        self.optimizer = self._new_optimizer()
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.smooth_size = smooth_size
@@ -101,6 +102,9 @@ class Mapper:
         for _ in range(iterations):
             self.step(current_frame)
         return self.last
+
+    def _new_optimizer(self) -> torch.optim.Adam:
+        return torch.optim.Adam(self.field.network.parameters(), lr=self.cfg.lr, betas=tuple(self.cfg.betas))
 
     def state_dict(self) -> dict:
         return {"network": self.field.network.state_dict(), "optimizer": self.optimizer.state_dict(),

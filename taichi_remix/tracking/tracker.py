@@ -30,7 +30,6 @@ current pose (``drop_sigmas``, :mod:`.score`: the scoring of a 640x480 frame too
 the same ATE on the study's sequences).
 """
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,8 +97,9 @@ class Tracker:
         self.templates = templates(tuple(cfg.pst_sizes), cfg.templates_per_size, template_cache)
         self.point_filter = PointFilter(cfg.max_depth, cfg.min_normal_cos, depth_sigma=tuple(depth_sigma),
                                         sigma_floor=map_sigma, edge_jump=cfg.edge_jump)
-        self.recent_fitness: deque[float] = deque(maxlen=cfg.noise_floor_frames)
-        """Final fitness of the last well-tracked frames (the running noise floor)."""
+        self.recent_fitness: list[float] = []
+        """Final fitness of the last ``noise_floor_frames`` well-tracked frames (the running noise floor; a list,
+        not a deque, as checkpoints hold plain containers)."""
         self.reference: PhotometricReference | None = None
         """The last frame passed to :meth:`remember` (the photometric term's reference)."""
 
@@ -107,6 +107,10 @@ class Tracker:
         """Keep ``frame`` at ``pose`` (a well-tracked or placed frame) as the next frame's photometric reference."""
         if self.cfg.photometric_weight > 0:
             self.reference = PhotometricReference(frame.rgb, frame.depth, frame.intrinsics, pose)
+
+    def record_fitness(self, fitness: float) -> None:
+        """Add a well-tracked frame's fitness to the noise floor (beyond ``noise_floor_frames`` the oldest leaves)."""
+        self.recent_fitness = (self.recent_fitness + [float(fitness)])[-self.cfg.noise_floor_frames:]
 
     def noise_floor(self) -> float | None:
         """Median fitness of the recent well-tracked frames (None before the first): what noise alone costs."""
@@ -169,7 +173,7 @@ class Tracker:
             pose, (fitness, count, _) = start, start_fit
         ok = count >= cfg.min_valid_points and fitness <= self.threshold(cfg.flag_level)
         if ok:
-            self.recent_fitness.append(fitness)
+            self.record_fitness(fitness)
         return TrackResult(pose, fitness, count, size, ok, iterations)
 
     def _fine(self, points: FramePoints, check: Check, volume: SparseVolume, pose: np.ndarray,
