@@ -277,19 +277,17 @@ def _ground_truth(sequence: Sequence) -> tuple[Any, Any] | None:
 def _stream(run: _Run, should_stop: _Stop) -> bool:
     """Feed the frames from ``recon.next_frame`` on through the reconstruction; False when ``should_stop``
     stopped it before the last frame."""
-    from tqdm import tqdm
-
-    from taichi_remix.errors import messages_through
     from taichi_remix.eval.ate import ate
+
+    from .progress import messages_above, progress
 
     recon, sequence = run.recon, run.sequence
     truth = _ground_truth(sequence)
     status: dict[str, str] = {}
     first = recon.next_frame
-    with tqdm(total=len(sequence), initial=first, unit="frame", desc="fuse", file=sys.stderr, leave=False,
-              mininterval=0) as bar, messages_through(lambda line: tqdm.write(line, file=sys.stderr)):
-        # the bar redraws every frame (a frame is slow); warnings print above it
-        def progress(report):
+    with progress(len(sequence), "fuse", "frame", initial=first) as bar, messages_above(bar):
+        # a bar redraws every frame (a frame is slow); warnings print above it
+        def on_frame(report):
             bar.update(1)
             n = recon.next_frame
             if report.losses:
@@ -313,8 +311,7 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
             if activity is not None and activity.label == "final pass":
                 if not final:
                     bar.close()
-                    final.append(tqdm(total=activity.total, unit="step", desc="final mapping pass", file=sys.stderr,
-                                      leave=False, mininterval=0.5))
+                    final.append(progress(activity.total, "final mapping pass", "step", redraw_s=0.5))
                 final[0].update(activity.done - final[0].n)
                 if activity.done == activity.total:
                     final[0].close()
@@ -323,7 +320,7 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
             bar.set_postfix_str(", ".join(v for v in status.values() if v))
 
         frames = _readable_frames(sequence, first, run.cfg.system.max_unreadable_frames)
-        return recon.run(frames, progress, checkpoint=run.folder.checkpoint, should_stop=should_stop,
+        return recon.run(frames, on_frame, checkpoint=run.folder.checkpoint, should_stop=should_stop,
                          on_backend=on_backend).finished
 
 

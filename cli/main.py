@@ -5,17 +5,19 @@ Heavy modules (taichi, torch, the readers) are imported inside the commands, so 
 
 from __future__ import annotations
 
+import logging
 import sys
 from pathlib import Path
 
 import click
 
 from taichi_remix import __version__
-from taichi_remix.errors import UserError
+from taichi_remix.errors import UserError, show_messages
 
 from .evaluate import evaluate
 from .fuse import fuse
 from .options import config_options, open_from_options, sequence_options
+from .progress import progress
 
 EXIT_USER_ERROR = 2
 
@@ -43,8 +45,10 @@ class RemixGroup(click.Group):
               default="auto", show_default=True, help="Taichi backend (env TAICHI_REMIX_ARCH).")
 @click.option("--threads", type=click.IntRange(min=1), envvar="TAICHI_REMIX_THREADS", default=None,
               help="CPU threads for Taichi and torch (env TAICHI_REMIX_THREADS; default every core).")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors: no notices, no progress.")
+@click.option("-v", "--verbose", is_flag=True, help="Also lines of detail (Taichi's start-up, ...).")
 @click.pass_context
-def cli(ctx: click.Context, arch: str, threads: int | None) -> None:
+def cli(ctx: click.Context, arch: str, threads: int | None, quiet: bool, verbose: bool) -> None:
     """Online RGB-D dense reconstruction (RemixFusion) on a laptop CPU or a CUDA GPU.
 
     \b
@@ -54,6 +58,9 @@ def cli(ctx: click.Context, arch: str, threads: int | None) -> None:
       taichi-remix fuse demo --out run              # track, fuse, write traj.txt and meshes
       taichi-remix config --preset lite --set tracking.iterations=8
     """
+    if quiet and verbose:
+        raise click.UsageError("-q/--quiet and -v/--verbose contradict each other")
+    show_messages(logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO)
     ctx.obj = {"arch": arch, "threads": threads}
 
 
@@ -86,8 +93,6 @@ def synth(out: Path, scene: str, frames: int, width: int, height: int, noise: st
     """Write a synthetic RGB-D sequence (TUM layout, exact ground truth) to the new folder OUT."""
     import shutil
 
-    from tqdm import tqdm
-
     from taichi_remix.synth import SCENES, generate
 
     if scene not in SCENES:
@@ -97,7 +102,7 @@ def synth(out: Path, scene: str, frames: int, width: int, height: int, noise: st
             raise UserError("--force replaces only an earlier synthetic sequence (no scene.json here)",
                             path=out)
         shutil.rmtree(out)
-    with tqdm(total=frames, unit="frame", desc=f"synth {scene}", file=sys.stderr, leave=False) as bar:
+    with progress(frames, f"synth {scene}", "frame") as bar:
         generate(out, scene=scene, frames=frames, width=width, height=height, noise=noise, seed=seed,
                  progress=lambda i: bar.update(1))
     click.echo(f"wrote {frames} frames of '{scene}' ({width}x{height}, noise {noise}) to {out}")

@@ -12,10 +12,15 @@ The Python API (names load on first use, so ``import taichi_remix`` stays light)
     tr.write_tum("traj.txt", result.timestamps, result.poses)
 """
 
+import os
 from importlib import import_module
 from typing import Any
 
 __version__ = "0.1.0"
+
+# Taichi prints a banner to stdout when it is imported, which a user's script or a pipe reading our stdout
+# does not want; init_backend logs the version at debug level instead.
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 _API = {
     "open_sequence": "io.sequence",

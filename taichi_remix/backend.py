@@ -8,12 +8,14 @@ and thread count come from the arguments, else the environment (``TAICHI_REMIX_A
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import UserError, notice
+from .errors import UserError, detail, notice
 
 ARCHES = ("auto", "cpu", "cuda")
 
@@ -105,10 +107,12 @@ def init_backend(arch: str | None = None, threads: int | None = None, debug: boo
 
     cache_dir = kernel_cache_dir()
     cache_dir.mkdir(parents=True, exist_ok=True)
-    ti.init(arch=ti.cpu if requested == "cpu" else ti.cuda, cpu_max_num_threads=n_threads, debug=debug,
-            offline_cache=os.environ.get("TAICHI_REMIX_OFFLINE_CACHE", "1") != "0",
-            offline_cache_file_path=str(cache_dir), log_level=ti.ERROR, default_fp=ti.f32, default_ip=ti.i32,
-            kernel_profiler=os.environ.get("TAICHI_REMIX_KERNEL_PROFILER") == "1")
+    with contextlib.redirect_stdout(io.StringIO()) as said:  # ti.init prints "[Taichi] Starting on arch=..."
+        ti.init(arch=ti.cpu if requested == "cpu" else ti.cuda, cpu_max_num_threads=n_threads, debug=debug,
+                offline_cache=os.environ.get("TAICHI_REMIX_OFFLINE_CACHE", "1") != "0",
+                offline_cache_file_path=str(cache_dir), log_level=ti.ERROR, default_fp=ti.f32, default_ip=ti.i32,
+                kernel_profiler=os.environ.get("TAICHI_REMIX_KERNEL_PROFILER") == "1")
+    detail(f"taichi {'.'.join(map(str, ti.__version__))}: {' '.join(said.getvalue().split())}")
     actual = "cuda" if impl.current_cfg().arch == ti.cuda else "cpu"
     if requested != actual:
         notice(f"arch={requested}: no CUDA device available, running on the CPU ({n_threads} threads)")

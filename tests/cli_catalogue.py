@@ -31,9 +31,10 @@ def fuse(seq: Path, out: Path, *extra):
 
 
 def stderr_lines(stderr: str) -> list[str]:
-    """The non-blank lines of stderr as a terminal shows them (a progress bar redraws itself after '\\r')."""
+    """The non-blank lines of stderr as a terminal shows them (a progress bar redraws itself after '\\r'),
+    without the ``progress:`` lines that stand in for the bar when stderr is not a terminal."""
     shown = (line.rsplit("\r", 1)[-1].strip() for line in stderr.split("\n"))
-    return [line for line in shown if line]
+    return [line for line in shown if line and not line.startswith("progress: ")]
 
 
 def assert_error(code: int, stderr: str, *words: str, alone: bool = True) -> None:

@@ -1,4 +1,4 @@
-"""Running the installed ``taichi-remix`` console script in a subprocess and watching its progress bar."""
+"""Running the installed ``taichi-remix`` console script in a subprocess and watching its progress lines."""
 
 import os
 import re
@@ -21,8 +21,9 @@ def console_script() -> str:
 
 def start_until(args: list[str], frames: int, total: int, timeout: float = 600) -> tuple[subprocess.Popen, bytes]:
     """Start ``args`` (a ``fuse`` run of ``total`` frames) and return the process, and what it wrote on
-    stderr so far, once its progress bar counts at least ``frames`` frames done."""
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    stderr so far, once its progress lines count at least ``frames`` frames done."""
+    env = {**os.environ, "TAICHI_REMIX_PROGRESS_SECONDS": "0"}  # stderr is a pipe: a progress line per frame
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     seen, deadline = b"", time.monotonic() + timeout
     while max(map(int, re.findall(rb" (\d+)/%d " % total, seen)), default=0) < frames:
         ready, _, _ = select.select([proc.stderr], [], [], max(0.0, deadline - time.monotonic()))

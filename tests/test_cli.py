@@ -1,5 +1,6 @@
 """The command line end to end: version, info on the real fixtures, synth + info, one-line errors."""
 
+import os
 import re
 import shutil
 import subprocess
@@ -107,6 +108,31 @@ def test_installed_console_script_never_prints_a_traceback(tmp_path):
     proc = subprocess.run([exe, "info", str(tmp_path / "nowhere")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.forked
+def test_a_log_gets_progress_lines_and_quiet_runs_say_only_their_results(tmp_path):
+    from taichi_remix.synth import generate
+
+    seq = generate(tmp_path / "seq", frames=4, width=48, height=36)
+    fuse = ("--arch", "cpu", "fuse", seq, "--residual", "off", "--poses", "gt", "--no-eval", "--out")
+    result = invoke(*fuse, tmp_path / "run")  # stderr is not a terminal here: lines, not a redrawn bar
+    assert result.exit_code == 0 and "\r" not in result.stderr, result.stderr
+    assert re.search(r"^progress: fuse 4/4 frames, [\d.]+ frames/s", result.stderr, re.M), result.stderr
+    quiet = invoke("-q", *fuse, tmp_path / "quiet")
+    assert quiet.exit_code == 0 and quiet.stderr == "", quiet.stderr
+    assert "wrote " in quiet.stdout
+    assert_one_line_error(invoke("-q", "-v", "backend"), "contradict")
+
+
+def test_stdout_holds_results_only_and_verbose_shows_taichi_starting(tmp_path):
+    exe = shutil.which("taichi-remix", path=str(Path(sys.executable).parent))
+    env = {**os.environ, "TAICHI_REMIX_CACHE": str(tmp_path / "cache")}
+    proc = subprocess.run([exe, "-v", "--arch", "cpu", "--threads", "1", "backend"], capture_output=True, text=True,
+                          env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert len(proc.stdout.splitlines()) == 1 and proc.stdout.startswith("arch cpu"), proc.stdout  # no banner
+    assert re.search(r"^debug: taichi 1\.\d+\.\d+: \[Taichi\] Starting on arch=", proc.stderr, re.M), proc.stderr
 
 
 def test_nn_and_cli_install_inside_the_package_only(tmp_path):

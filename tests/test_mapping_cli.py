@@ -35,7 +35,7 @@ def test_residual_run_writes_the_mixed_mesh_and_a_checkpoint(tmp_path, taichi_ba
     assert len(mesh.faces) > 1000
     for name in ("mesh.ply", "mesh_coarse.ply"):
         check_mesh_file(run / name)
-    state = torch.load(run / "checkpoint" / "residual.pt", weights_only=False)
+    state = torch.load(run / "checkpoint" / "residual.pt", weights_only=True)  # plain tensors and containers
     assert state["mapper"]["steps"] == 11 and {"network", "optimizer"} <= set(state["mapper"])
     assert state["ba"]["steps"] == 5 and state["ba"]["mode"] == "rba"
     assert not [p for p in (run / "checkpoint").iterdir() if p.name != "residual.pt"]  # no temporary left
