@@ -26,7 +26,7 @@ from .options import open_from_options
 @click.pass_context
 def evaluate(ctx: click.Context, run_dir: Path, gt_sequence: Path | None, gt_mesh: Path | None,
              align_scale: bool, icp: bool, spacing: float, cull_every: int, render_every: int) -> None:
-    """Evaluate the run folder RUN_DIR written by ``taichi-remix fuse``: trajectory (ATE, RPE), meshes
+    """Evaluate the run folder RUN_DIR written by taichi-remix fuse: trajectory (ATE, RPE), meshes
     (accuracy, completion, completion ratio, F1 after culling) and renderings (PSNR, SSIM, depth L1).
     Writes RUN_DIR/metrics.json, trajectory.png, mesh_error.ply and views/, and prints a summary.
     """

@@ -16,7 +16,8 @@ from taichi_remix.errors import UserError
 from taichi_remix.profiling import PROFILE, section
 from taichi_remix.run_folder import CHECKPOINT, RECORD, RunFolder
 
-from .options import config_options, open_from_options, sequence_options
+from .options import (CONFIG_OPTIONS, SEQUENCE_OPTIONS, SectionedCommand, config_options, open_from_options,
+                      sequence_options)
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -43,7 +44,11 @@ class _Run:
     backend: Backend
 
 
-@click.command()
+@click.command(cls=SectionedCommand, sections=(
+    ("Input", ("resume", *SEQUENCE_OPTIONS)),
+    ("Method", ("poses", "residual", "ba", *CONFIG_OPTIONS)),
+    ("Output", ("out", "force", "profile")),
+    ("Evaluation", ("evaluate", "gt_mesh"))))
 @click.argument("seq", required=False, type=click.Path(file_okay=False, path_type=Path))
 @click.option("--poses", type=click.Choice(["tracked", "gt"]), default="tracked", show_default=True,
               help="Track every frame against the moving volume, or fuse at the ground-truth poses.")
@@ -84,14 +89,14 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
     profile.csv (the time of every stage, see --profile) and, with the residual, mapping.csv
     (milliseconds and losses of every mapping and BA step) and
     checkpoint/residual.pt (network, optimiser and pose-model state); then evaluates it like
-    ``taichi-remix eval``: metrics.json (with timing and peak memory), trajectory.png, mesh_error.ply,
+    taichi-remix eval: metrics.json (with timing and peak memory), trajectory.png, mesh_error.ply,
     views/.
 
     OUT must be new or empty (--force replaces a previous run there); one process at a time writes it.
-    Every ``system.checkpoint_every`` keyframes or ``system.checkpoint_seconds`` the whole state goes to
+    Every system.checkpoint_every keyframes or system.checkpoint_seconds the whole state goes to
     checkpoint/state.pt. Ctrl-C (or SIGTERM) stops after the current frame with a checkpoint and the
     trajectory so far, or ends the final mapping pass at the next step and writes every output from the
-    state reached (twice aborts at once); ``--resume OUT`` continues from the last checkpoint (or starts
+    state reached (twice aborts at once); --resume OUT continues from the last checkpoint (or starts
     the run over in OUT when it was killed before one).
 
     \b

@@ -79,3 +79,33 @@ def config_options(f: Callable[..., Any]) -> Callable[..., Any]:
     for option in reversed(options):
         f = option(f)
     return f
+
+
+class SectionedCommand(click.Command):
+    """A command whose ``--help`` lists its options under headings: ``sections`` is a sequence of (heading,
+    parameter names); options in no section come last, under "Other options"."""
+
+    def __init__(self, *args: Any, sections: tuple[tuple[str, tuple[str, ...]], ...] = (), **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.sections = sections
+
+    def format_options(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        records = {p.name: p.get_help_record(ctx) for p in self.get_params(ctx) if isinstance(p, click.Option)}
+        placed: set[str] = set()
+        for heading, names in self.sections:
+            rows = [records[n] for n in names if records.get(n)]
+            placed.update(names)
+            if rows:
+                with formatter.section(heading):
+                    formatter.write_dl(rows)
+        rest = [r for n, r in records.items() if r and n not in placed]
+        if rest:
+            with formatter.section("Other options"):
+                formatter.write_dl(rest)
+
+
+SEQUENCE_OPTIONS = ("dataset", "intrinsics", "depth_scale", "start", "stride", "max_frames", "tolerance",
+                    "sort_timestamps")
+"""Parameter names of :func:`sequence_options`."""
+CONFIG_OPTIONS = ("preset", "config_file", "overrides")
+"""Parameter names of :func:`config_options`."""

@@ -37,6 +37,14 @@ def test_version_and_help():
     assert result.exit_code == 0 and __version__ in result.output
     result = invoke("--help")
     assert result.exit_code == 0 and "synth" in result.output and "info" in result.output
+    for command in ("fuse", "eval", "info", "synth", "config"):  # plain text, no reStructuredText markup
+        text = invoke(command, "--help").output
+        assert "``" not in text and ":func:" not in text and ":class:" not in text, text
+    text = invoke("fuse", "--help").output
+    headings = [line for line in text.splitlines() if line.endswith(":") and not line.startswith(" ")]
+    assert headings[-5:] == ["Input:", "Method:", "Output:", "Evaluation:", "Other options:"], headings
+    rows = [text.index(f"\n  {option} ") for option in ("--max-frames", "--poses", "--out", "--gt-mesh")]
+    assert rows == sorted(rows), rows
 
 
 @pytest.mark.parametrize("sub", ["", "office0"])
