@@ -50,6 +50,29 @@ def test_a_tracked_run_returns_its_trajectory_health_timings_and_meshes(seq_path
     assert len(result.coarse_mesh.faces) > 0
 
 
+@pytest.mark.slow
+@pytest.mark.forked
+def test_fifty_reconstructions_are_created_and_freed_in_one_process(seq_path, taichi_release_backend):
+    """Taichi cannot free sparse fields: a process died on its fourth reconstruction until a collected
+    volume's fields went to the next volume of the same layout (taichi_remix/volume/storage.py)."""
+    import gc
+
+    seq = tr.open_sequence(seq_path, max_frames=2)
+    frames = [seq[i] for i in range(len(seq))]
+    cfg = small_config()
+    fields, poses = set(), []
+    for _ in range(50):
+        rec = tr.Reconstruction(cfg)
+        for frame in frames:
+            rec.process(frame)
+        fields.add(id(rec.frontend.fusion.coarse.volume.fields))
+        poses.append(rec.poses)
+        del rec
+        gc.collect()
+    assert len(fields) <= 2  # the first reconstruction's fields, reused by each one after
+    np.testing.assert_allclose(poses[-1], poses[0], atol=1e-6)  # reused fields start clear: the same run
+
+
 @pytest.mark.forked
 def test_given_poses_are_fused_at_and_a_frame_without_one_is_not(seq_path, taichi_release_backend):
     seq = tr.open_sequence(seq_path)

@@ -12,6 +12,7 @@ import taichi as ti
 
 from ..config import MovingVolumeConfig
 from .sparse import MAX_TOUCHED_BLOCKS, SparseVolume
+from .storage import reuse
 
 
 @ti.data_oriented
@@ -32,8 +33,9 @@ class MovingVolume(SparseVolume):
         self.anchor = np.asarray(anchor, dtype=np.float64).copy()
         self.moves = 0
         self.set_window_lo(self._lo_for(self.anchor))
-        self._leaving = ti.Vector.field(3, ti.i32, shape=min(self.ring_blocks**3, MAX_TOUCHED_BLOCKS))
-        self._n_leaving = ti.field(ti.i32, shape=())
+        n = min(self.ring_blocks**3, MAX_TOUCHED_BLOCKS)
+        (self._leaving, self._n_leaving), _ = reuse(self, ("leaving", n), lambda: (
+            ti.Vector.field(3, ti.i32, shape=n), ti.field(ti.i32, shape=())))
 
     def _init_args(self) -> tuple:
         return (self.cfg, self.anchor)

@@ -14,7 +14,8 @@ import taichi as ti
 
 from ..errors import UserError
 from .code_pool import TABLE_MAX_RING, CodePool
-from .layout import BLOCK, BLOCK_VOXELS, allocate_fields, encode_tsdf, ring_size_for
+from .layout import BLOCK, BLOCK_VOXELS, VolumeFields, allocate_fields, encode_tsdf, ring_size_for
+from .storage import reuse
 
 # Blocks one frame may touch; a 640x480 frame at 1 cm touches well under 20 000.
 MAX_TOUCHED_BLOCKS = 1 << 18
@@ -96,6 +97,28 @@ class MemoryUse:
     """Bytes of voxel data in those blocks."""
 
 
+@dataclass(frozen=True)
+class _VolumeStorage:
+    """Every Taichi field of one volume, allocated together and reused together (:mod:`.storage`)."""
+
+    fields: VolumeFields
+    code_pool: CodePool | None
+    window_lo: ti.Field
+    window_size: ti.Field
+    touched: ti.Field
+    n_touched: ti.Field
+    n_new: ti.Field
+
+    @classmethod
+    def allocate(cls, ring_blocks: int, with_color: bool, nearest_codes: bool, pooled: bool,
+                 capacity: int) -> "_VolumeStorage":
+        return cls(allocate_fields(ring_blocks, with_color, nearest_codes and not pooled),
+                   CodePool(ring_blocks, capacity) if pooled else None,
+                   ti.Vector.field(3, ti.i32, shape=()), ti.Vector.field(3, ti.i32, shape=()),
+                   ti.Vector.field(3, ti.i32, shape=MAX_TOUCHED_BLOCKS), ti.field(ti.i32, shape=()),
+                   ti.field(ti.i32, shape=()))
+
+
 @ti.data_oriented
 class SparseVolume:
     """A sparse TSDF volume of 8^3-voxel blocks under a pointer hierarchy.
@@ -131,22 +154,24 @@ class SparseVolume:
         self.capacity = int(USABLE_FRACTION * TREE_BYTES / (BLOCK_VOXELS * self._voxel_bytes))
         """Blocks this volume may allocate (Taichi crashes beyond TREE_BYTES in one sparse tree)."""
         pooled = nearest_codes and self.ring_blocks <= TABLE_MAX_RING
-        self.fields = allocate_fields(self.ring_blocks, with_color, nearest_codes and not pooled)
         self.pooled_codes = pooled
-        self.code_pool = CodePool(self.ring_blocks, self.capacity) if pooled else None
+        layout = ("volume", self.ring_blocks, with_color, nearest_codes, self.capacity if pooled else 0)
+        storage, reused = reuse(self, layout, lambda: _VolumeStorage.allocate(self.ring_blocks, with_color,
+                                                                              nearest_codes, pooled, self.capacity))
+        self.fields = storage.fields
+        self.code_pool = storage.code_pool
         """The nearest codes of a small ring (a moving window), found through a block table."""
+        self._window_lo, self._window_size = storage.window_lo, storage.window_size
+        self._touched, self._n_touched, self._n_new = storage.touched, storage.n_touched, storage.n_new
         self.window_blocks = tuple(min(w, self.ring_blocks) for w in window)
-        self._window_lo = ti.Vector.field(3, ti.i32, shape=())
-        self._window_size = ti.Vector.field(3, ti.i32, shape=())
         self._window_size[None] = self.window_blocks
         self.set_window_lo(tuple(-(w // 2) for w in self.window_blocks))
-        self._touched = ti.Vector.field(3, ti.i32, shape=MAX_TOUCHED_BLOCKS)
-        self._n_touched = ti.field(ti.i32, shape=())
-        self._n_new = ti.field(ti.i32, shape=())
         self._frame_id = 0
         self._last_touched = 0
         self._allocated = 0
         """Blocks allocated, counted as frames allocate them (listing a tree of blocks took 10-20 ms a frame)."""
+        if reused:
+            self.clear()  # the blocks of the volume that had these fields
 
     # ----- window -----------------------------------------------------------------------------------
     @property
