@@ -284,7 +284,7 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
     stopped it before the last frame."""
     from taichi_remix.eval.ate import ate
 
-    from .progress import messages_above, progress
+    from .progress import messages_above, progress, show_now
 
     recon, sequence = run.recon, run.sequence
     truth = _ground_truth(sequence)
@@ -304,11 +304,14 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
                 except ValueError:
                     pass
             lost = recon.frontend.lost_since
+            was_lost = bool(status.get("lost"))
             status["lost"] = f"LOST since frame {lost}" if lost is not None else ""
             if n % ATE_EVERY == 0:
                 flagged = len(recon.frontend.flagged())
                 status["untracked"] = f"{flagged} untracked" if flagged else ""
             bar.set_postfix_str(", ".join(v for v in status.values() if v), refresh=False)
+            if (lost is not None) != was_lost:
+                show_now(bar)  # a log file gets the loss (and the recovery) when it happens
 
         final = []  # the final pass's own bar, once it starts
 

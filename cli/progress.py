@@ -45,11 +45,15 @@ class ProgressLines:
         self.n += n
         now = time.perf_counter()
         if now - self._last >= self.every_s:
-            self._last = now
-            self._line(now)
+            self.show_now()
 
     def set_postfix_str(self, text: str, refresh: bool = True) -> None:  # noqa: ARG002 - tqdm's signature
         self.postfix = text
+
+    def show_now(self) -> None:
+        """A line now, whatever the time since the last one."""
+        self._last = time.perf_counter()
+        self._line(self._last)
 
     def close(self) -> None:
         if not self._closed:
@@ -85,6 +89,12 @@ def progress(total: int, desc: str, unit: str, initial: int = 0, redraw_s: float
 
     return tqdm(total=total, initial=initial, unit=unit, desc=desc, file=sys.stderr, leave=False,
                 mininterval=redraw_s)
+
+
+def show_now(bar) -> None:
+    """Write a progress line now (news a log should not wait for, e.g. tracking lost); a bar shows it anyway."""
+    if isinstance(bar, ProgressLines):
+        bar.show_now()
 
 
 @contextlib.contextmanager
