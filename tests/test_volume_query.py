@@ -115,6 +115,20 @@ def test_the_value_only_trilinear_read_matches_numpy(volume):
     np.testing.assert_allclose(tsdf, [r[1] for r in ref], atol=1e-5)  # 1 where not valid, as query says
 
 
+def test_a_query_without_gradients_gives_the_same_values_to_float_rounding(volume):
+    from taichi_remix.volume.query import query, query_with_gradients
+
+    pts = torch.tensor(sample_points(seed=4), dtype=torch.float32)
+    full, lean = query_with_gradients(volume, pts), query_with_gradients(volume, pts, gradients=False)
+    assert lean[1] is None and lean[3] is None  # no gradient, no colour Jacobian
+    torch.testing.assert_close(full[4], lean[4], rtol=0, atol=0)  # validity exactly
+    for a, b in ((full[0], lean[0]), (full[2], lean[2])):  # the compiler may fuse multiply-adds otherwise
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    tsdf, _, _ = query(volume, pts)  # points without grad take the lean kernel
+    torch.testing.assert_close(tsdf, lean[0], rtol=0, atol=0)
+    assert not tsdf.requires_grad
+
+
 def test_gradients_flow_to_points_gradcheck(volume):
     from taichi_remix.volume.query import query
 
