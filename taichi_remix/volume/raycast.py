@@ -4,7 +4,7 @@ Rays march only where blocks are: a first pass projects every allocated block in
 :data:`TILE` x :data:`TILE` pixel tiles and keeps, per tile, the nearest and farthest depth of the
 blocks seen there (Open3D's ``VoxelBlockGrid.ray_cast`` estimates the same range). A ray starts at its
 tile's nearest depth and stops after the farthest; a tile without blocks casts no ray. Marching the
-space in front of the first block half a block per step had taken 40 % of a 640x480 cast. In free
+space in front of the first block half a block per step had taken a third of a 640x480 cast. In free
 space (the nearest voxel at TSDF 1) a step reads that voxel alone; nearer the surface it reads the
 trilinear TSDF without its gradient (:func:`~.query.trilinear_value`), and steps as Open3D does, by the
 TSDF times the truncation and at least a voxel. Gradient and colour are read once, at the hit. A
