@@ -76,12 +76,10 @@ class MovingVolume(SparseVolume):
 
     @ti.kernel
     def _collect_leaving(self, new_lo: ti.types.ndarray()):
-        lo = self._window_lo[None]
         size = self._window_size[None]
         target = ti.Vector([new_lo[0], new_lo[1], new_lo[2]])
         for b in ti.grouped(self.fields.block_snode):
-            world = lo + (b - lo) % self.fields.ring_blocks
-            rel = world - target
+            rel = self.window_block(b) - target
             if not ((rel >= 0).all() and (rel < size).all()):
                 k = ti.atomic_add(self._n_leaving[None], 1)
                 if k < self._leaving.shape[0]:

@@ -45,11 +45,9 @@ def _block_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy: 
     where none does). A block counts one voxel beyond its faces: a trilinear sample there reads it."""
     R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     o = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
-    lo = vol._window_lo[None]
     tiles_y, tiles_x = z_lo.shape[0], z_lo.shape[1]
     for b in ti.grouped(vol.fields.block_snode):
-        world = lo + (b - lo) % vol.fields.ring_blocks  # the window's block in this ring slot
-        corner = world * vol.block_size - vol.voxel_size
+        corner = vol.window_block(b) * vol.block_size - vol.voxel_size
         side = vol.block_size + 2 * vol.voxel_size
         zmin, zmax = far, 0.0
         umin, umax, vmin, vmax = 1e9, -1e9, 1e9, -1e9

@@ -13,9 +13,9 @@ import numpy as np
 import taichi as ti
 
 from ..errors import UserError
-from .code_pool import TABLE_MAX_RING, CodePool
-from .layout import BLOCK, BLOCK_VOXELS, VolumeFields, allocate_fields, encode_tsdf, ring_size_for
-from .storage import reuse
+from .code_pool import TABLE_MAX_RING
+from .layout import BLOCK, BLOCK_VOXELS, encode_tsdf, ring_size_for
+from .storage import VolumeStorage, reuse
 
 # Blocks one frame may touch; a 640x480 frame at 1 cm touches well under 20 000.
 MAX_TOUCHED_BLOCKS = 1 << 18
@@ -97,28 +97,6 @@ class MemoryUse:
     """Bytes of voxel data in those blocks."""
 
 
-@dataclass(frozen=True)
-class _VolumeStorage:
-    """Every Taichi field of one volume, allocated together and reused together (:mod:`.storage`)."""
-
-    fields: VolumeFields
-    code_pool: CodePool | None
-    window_lo: ti.Field
-    window_size: ti.Field
-    touched: ti.Field
-    n_touched: ti.Field
-    n_new: ti.Field
-
-    @classmethod
-    def allocate(cls, ring_blocks: int, with_color: bool, nearest_codes: bool, pooled: bool,
-                 capacity: int) -> "_VolumeStorage":
-        return cls(allocate_fields(ring_blocks, with_color, nearest_codes and not pooled),
-                   CodePool(ring_blocks, capacity) if pooled else None,
-                   ti.Vector.field(3, ti.i32, shape=()), ti.Vector.field(3, ti.i32, shape=()),
-                   ti.Vector.field(3, ti.i32, shape=MAX_TOUCHED_BLOCKS), ti.field(ti.i32, shape=()),
-                   ti.field(ti.i32, shape=()))
-
-
 @ti.data_oriented
 class SparseVolume:
     """A sparse TSDF volume of 8^3-voxel blocks under a pointer hierarchy.
@@ -155,9 +133,8 @@ class SparseVolume:
         """Blocks this volume may allocate (Taichi crashes beyond TREE_BYTES in one sparse tree)."""
         pooled = nearest_codes and self.ring_blocks <= TABLE_MAX_RING
         self.pooled_codes = pooled
-        layout = ("volume", self.ring_blocks, with_color, nearest_codes, self.capacity if pooled else 0)
-        storage, reused = reuse(self, layout, lambda: _VolumeStorage.allocate(self.ring_blocks, with_color,
-                                                                              nearest_codes, pooled, self.capacity))
+        layout = (self.ring_blocks, with_color, nearest_codes, self.capacity if pooled else 0, MAX_TOUCHED_BLOCKS)
+        storage, reused = reuse(self, ("volume", *layout), lambda: VolumeStorage.allocate(*layout))
         self.fields = storage.fields
         self.code_pool = storage.code_pool
         """The nearest codes of a small ring (a moving window), found through a block table."""
@@ -192,6 +169,12 @@ class SparseVolume:
     def slot(self, voxel):
         """Field index of world voxel index ``voxel`` (ring addressing)."""
         return voxel & (self.fields.ring_blocks * BLOCK - 1)  # floor-mod by a power of two
+
+    @ti.func
+    def window_block(self, ring_block):
+        """The world block coordinate of the window's block in ring slot ``ring_block`` (a struct-for index)."""
+        lo = self._window_lo[None]
+        return lo + (ring_block - lo) % self.fields.ring_blocks
 
     @ti.func
     def block_of(self, voxel):
@@ -402,11 +385,10 @@ class SparseVolume:
     @ti.kernel
     def _list_blocks(self, coords: ti.types.ndarray()) -> ti.i32:
         n = 0
-        lo = self._window_lo[None]
         for b in ti.grouped(self.fields.block_snode):
             k = ti.atomic_add(n, 1)
             if k < coords.shape[0]:
-                world = lo + (b - lo) % self.fields.ring_blocks  # the window's block in this ring slot
+                world = self.window_block(b)
                 for a in ti.static(range(3)):
                     coords[k, a] = world[a]
         return n

@@ -1,4 +1,5 @@
-"""Taichi fields that outlive their volume, so that a process can create and free any number of volumes.
+"""A volume's Taichi fields (:class:`VolumeStorage`), which outlive it, so that a process can create and
+free any number of volumes.
 
 Taichi 1.7.4 on the CPU cannot give sparse fields back: a process holds about 16 pointer SNodes in all
 (:mod:`.layout`), and destroying a ``FieldsBuilder`` tree with pointer levels corrupted the heap within
@@ -14,9 +15,42 @@ from __future__ import annotations
 import threading
 import weakref
 from collections.abc import Callable, Hashable
+from dataclasses import dataclass
 from typing import TypeVar
 
+import taichi as ti
+
+from .code_pool import CodePool
+from .layout import VolumeFields, allocate_fields
+
 T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class VolumeStorage:
+    """Every Taichi field of one :class:`~.sparse.SparseVolume`, allocated and reused together."""
+
+    fields: VolumeFields
+    """The blocks (:func:`~.layout.allocate_fields`)."""
+    code_pool: CodePool | None
+    """The nearest codes of a small ring (a moving window), found through a block table."""
+    window_lo: ti.Field
+    window_size: ti.Field
+    touched: ti.Field
+    """The blocks the last frame touched."""
+    n_touched: ti.Field
+    n_new: ti.Field
+
+    @classmethod
+    def allocate(cls, ring_blocks: int, with_color: bool, nearest_codes: bool, code_pool_capacity: int,
+                 max_touched: int) -> "VolumeStorage":
+        """New fields; the nearest codes go to a :class:`CodePool` of that capacity when it is not 0."""
+        pooled = nearest_codes and code_pool_capacity > 0
+        return cls(allocate_fields(ring_blocks, with_color, nearest_codes and not pooled),
+                   CodePool(ring_blocks, code_pool_capacity) if pooled else None,
+                   ti.Vector.field(3, ti.i32, shape=()), ti.Vector.field(3, ti.i32, shape=()),
+                   ti.Vector.field(3, ti.i32, shape=max_touched), ti.field(ti.i32, shape=()),
+                   ti.field(ti.i32, shape=()))
 
 _FREE: dict[Hashable, list] = {}
 _LOCK = threading.Lock()
@@ -39,8 +73,3 @@ def reuse(owner: object, key: Hashable, make: Callable[[], T]) -> tuple[T, bool]
     weakref.finalize(owner, _give_back, key, fields)
     return fields, reused
 
-
-def pooled(key: Hashable) -> int:
-    """Fields of layout ``key`` waiting in the pool (for tests)."""
-    with _LOCK:
-        return len(_FREE.get(key, ()))
