@@ -1,8 +1,10 @@
-"""The photometric term of the tracker's refinement: residuals and Jacobians against finite differences,
-and a wall-only stretch, where the TSDF cannot see a sideways shift and the wall's texture can."""
+"""The tracker's refinement: the photometric residuals and Jacobians against finite differences, the
+kernel's cost and system against the NumPy reference and its own finite differences, and a wall-only
+stretch, where the TSDF cannot see a sideways shift and the wall's texture can."""
 
 import numpy as np
 import pytest
+from refine_reference import Terms, residuals
 
 from taichi_remix.geometry import Intrinsics, make_pose, pixel_rays, so3_exp
 from taichi_remix.tracking.photometric import PhotometricReference, grey
@@ -36,11 +38,11 @@ def test_residuals_vanish_at_the_true_pose_and_jacobians_match_finite_difference
     points = (pixel_rays(INTR) * depth[..., None])[20:100:7, 20:140:7].reshape(-1, 3)
     values = grey(rgb)[20:100:7, 20:140:7].reshape(-1).astype(np.float64)
 
-    def residuals(p):
+    def at(p):
         rotated = points @ p[:3, :3].T
-        return reference.residuals(rotated, rotated + p[:3, 3], values)
+        return residuals(reference, rotated, rotated + p[:3, 3], values)
 
-    r, J, valid = residuals(pose)
+    r, J, valid = at(pose)
     assert valid.mean() > 0.9
     assert np.abs(r[valid]).mean() < 0.01  # against grey levels spanning 0.2-0.8
     eps = 1e-3
@@ -52,7 +54,7 @@ def test_residuals_vanish_at_the_true_pose_and_jacobians_match_finite_difference
             moved = pose.copy()
             moved[:3, :3] = so3_exp(step[3:]) @ pose[:3, :3]
             moved[:3, 3] += step[:3]
-            diffs.append(residuals(moved)[0])
+            diffs.append(at(moved)[0])
         numeric = ((diffs[0] - diffs[1]) / (2 * eps))[valid]
         analytic = J[valid, k]
         # per point, the Sobel gradient and the bilinear interpolant's slope differ a little; overall they agree
@@ -66,8 +68,56 @@ def test_occluded_points_and_points_outside_the_reference_image_are_left_out():
     depth_r[:, :80] = 1.0  # something nearer covers the left half of the reference view
     reference = PhotometricReference(rgb_r, depth_r, INTR, np.eye(4))
     points = np.array([[-0.5, 0.0, WALL], [0.5, 0.0, WALL], [5.0, 0.0, WALL]])  # occluded, seen, outside
-    _, _, valid = reference.residuals(points, points, np.zeros(3))
+    _, _, valid = residuals(reference, points, points, np.zeros(3))
     assert valid.tolist() == [False, True, False]
+
+
+def step_pose(pose: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """``pose`` moved by ``step`` (delta, omega) in the tracker's convention."""
+    moved = pose.copy()
+    moved[:3, :3] = so3_exp(step[3:]) @ pose[:3, :3]
+    moved[:3, 3] += step[:3]
+    return moved
+
+
+@pytest.mark.usefixtures("taichi_backend")
+@pytest.mark.forked
+def test_the_refinement_kernel_sums_what_the_numpy_reference_does_and_its_system_is_the_cost_gradient():
+    from taichi_remix.config_files import load_config
+    from taichi_remix.tracking.refine import Photometric, _Terms
+    from taichi_remix.volume.moving import MovingVolume
+
+    cfg = load_config(config="synthetic")
+    tilt = make_pose(so3_exp(np.array([0.25, -0.2, 0.0])), np.zeros(3))  # a slanted wall: every direction seen
+    depth0, rgb0 = wall_frame(tilt, scale=4.0)
+    volume = MovingVolume(cfg.moving_volume, np.zeros(3))
+    volume.integrate(depth0, rgb0, INTR, tilt)
+    pose = step_pose(tilt, np.array([0.006, -0.004, 0.005, 0.003, -0.004, 0.002]))
+    depth1, rgb1 = wall_frame(pose, scale=4.0)
+    depth1 += 0.004 * np.sin(np.arange(depth1.size).reshape(depth1.shape))  # residuals of both signs
+    inner = np.s_[12:-12:4, 12:-12:4]  # well inside both views: no point is lost or found by a small step
+    points = (pixel_rays(INTR) * depth1[..., None])[inner].reshape(-1, 3)
+    values = grey(rgb1)[inner].reshape(-1).astype(np.float64)
+    w2 = np.linspace(0.5, 2.0, len(points))
+    photometric = Photometric(PhotometricReference(rgb0, depth0, INTR, tilt), values, weight=0.5)
+    start = step_pose(pose, np.array([0.004, 0.003, -0.006, -0.002, 0.001, 0.003]))
+    for pm in (None, photometric):
+        kernel = _Terms(volume, points, start, 0.3, 1.0, w2, pm)
+        numpy = Terms(volume, points, start, 0.3, 1.0, w2, pm)
+        assert kernel.usable == numpy.usable > 100
+        assert kernel.reference[0] == pytest.approx(numpy.reference[0], rel=1e-12)
+        assert kernel.reference[1] == numpy.reference[1]
+        # equal to the float32 lookups' rounding: the world points are rounded to float32 after their f64 sums,
+        # and a point an ulp across a voxel face reads another cell's gradient
+        assert kernel.cost == pytest.approx(numpy.cost, rel=1e-6)
+        np.testing.assert_allclose(kernel.H, numpy.H, rtol=1e-4, atol=1e-4 * np.abs(numpy.H).max())
+        np.testing.assert_allclose(kernel.b, numpy.b, rtol=1e-4, atol=1e-4 * np.abs(numpy.b).max())
+        # b is the gradient of the cost (half the squared, Huber-weighted residuals) in (delta, omega)
+        eps = 1e-5
+        numeric = [(_Terms(volume, points, step_pose(start, e), 0.3, 1.0, w2, pm, kernel.reference).cost
+                    - _Terms(volume, points, step_pose(start, -e), 0.3, 1.0, w2, pm, kernel.reference).cost)
+                   / (2 * eps) for e in eps * np.eye(6)]
+        np.testing.assert_allclose(numeric, kernel.b, rtol=0.05, atol=0.02 * np.abs(kernel.b).max())
 
 
 @pytest.mark.usefixtures("taichi_backend")

@@ -47,39 +47,3 @@ class PhotometricReference:
         self.rotation_t = np.asarray(pose, np.float64)[:3, :3].T
         self.position = np.asarray(pose, np.float64)[:3, 3]
         self.occlusion_band = occlusion_band
-
-    def residuals(self, rotated: np.ndarray, world: np.ndarray, values: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(residuals [M], Jacobians [M, 6] in (delta, omega), valid [M]) of points at world positions
-        ``world`` = R p + t (``rotated`` = R p) with grey levels ``values``.
-
-        The Jacobian follows the tracker's update: a world point moves by ``delta + omega x (R p)``.
-        """
-        intr = self.intr
-        q = (world - self.position) @ self.rotation_t.T  # reference camera frame
-        z = q[:, 2]
-        ahead = z > 1e-6
-        zs = np.where(ahead, z, 1.0)
-        u = intr.fx * q[:, 0] / zs + intr.cx
-        v = intr.fy * q[:, 1] / zs + intr.cy
-        h, w = self.depth.shape
-        inside = ahead & (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
-        ui = np.clip(np.rint(u).astype(np.int64), 0, w - 1)
-        vi = np.clip(np.rint(v).astype(np.int64), 0, h - 1)
-        d = self.depth[vi, ui]
-        valid = inside & (d > 0) & (np.abs(d - z) < self.occlusion_band * z)
-        sample = _bilinear(self.channels, np.clip(u, 0, w - 2), np.clip(v, 0, h - 2))
-        r = sample[:, 0] - values
-        du = np.stack([intr.fx / zs, np.zeros_like(zs), -intr.fx * q[:, 0] / zs**2], axis=1)
-        dv = np.stack([np.zeros_like(zs), intr.fy / zs, -intr.fy * q[:, 1] / zs**2], axis=1)
-        g = (sample[:, 1:2] * du + sample[:, 2:3] * dv) @ self.rotation_t  # d r / d world point
-        return r, np.concatenate([g, np.cross(rotated, g)], axis=1), valid
-
-
-def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """[M, C] bilinear samples of ``image`` [H, W, C] at pixels (u, v) within [0, W - 2] x [0, H - 2], in float64
-    (OpenCV's remap rounds positions to 1/32 pixel)."""
-    u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-    a, b = (u - u0)[:, None], (v - v0)[:, None]
-    corner = lambda dv, du: image[v0 + dv, u0 + du].astype(np.float64)  # noqa: E731
-    return (1 - b) * ((1 - a) * corner(0, 0) + a * corner(0, 1)) + b * ((1 - a) * corner(1, 0) + a * corner(1, 1))

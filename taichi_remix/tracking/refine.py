@@ -17,11 +17,10 @@ centre, so a world point ``x = R p + t`` moves by ``delta + omega x (R p)``.
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..geometry import so3_exp
-from ..volume.query import query_with_gradients
 from ..volume.sparse import SparseVolume
+from .normal_equations import refinement_sums
 from .photometric import PhotometricReference
 
 
@@ -47,45 +46,36 @@ class Photometric:
     """Huber threshold in units of ``sigma``."""
 
 
-def _huber(r: np.ndarray, huber: float) -> np.ndarray:
-    r = np.abs(r)
-    return np.where(r < huber, 0.5 * r * r, huber * (r - 0.5 * huber))
+def _huber(r: float, huber: float) -> float:
+    r = abs(r)
+    return 0.5 * r * r if r < huber else huber * (r - 0.5 * huber)
 
 
 class _Terms:
-    """The refinement's cost at a pose, and its Gauss-Newton system (``H``, ``b``)."""
+    """The refinement's cost at a pose, and its Gauss-Newton system (``H``, ``b``), from the kernel's sums
+    (:mod:`.normal_equations`). ``reference``: the (weight kept, points seen) of the first pose evaluated,
+    against which points lost at this pose are counted."""
 
     def __init__(self, volume: SparseVolume, points: np.ndarray, pose: np.ndarray, huber: float, lost_cost: float,
                  w2: np.ndarray, photometric: Photometric | None, reference: tuple[float, int] | None = None):
-        rotated = points @ pose[:3, :3].T
-        world = rotated + pose[:3, 3]
-        tsdf, grad, _, _, valid = query_with_gradients(volume, torch.from_numpy(world.astype(np.float32)))
-        tsdf, grad, valid = tsdf.numpy().astype(np.float64), grad.numpy().astype(np.float64), valid.numpy()
-        kept = float(w2[valid].sum())
-        self.reference = (kept, 0) if reference is None else reference
+        pm = photometric
+        tsdf, grey = refinement_sums(volume, points, w2, pose, huber, pm.reference if pm else None,
+                                     pm.values if pm else None, pm.sigma if pm else 1.0, pm.huber if pm else 1.0)
+        kept = tsdf.counted
+        self.reference = (kept, int(grey.counted) if grey else 0) if reference is None else reference
         lost = lost_cost * max(self.reference[0] - kept, 0.0)
         norm = max(kept + lost, 1e-12)
-        self.cost = float(((w2[valid] * _huber(tsdf[valid], huber)).sum() + lost * huber * (1.0 - 0.5 * huber)) / norm)
-        use = valid & (np.abs(tsdf) < 1.0)
-        g, r = grad[use], tsdf[use]
-        J = np.concatenate([g, np.cross(rotated[use], g)], axis=1)  # d tsdf / d (delta, omega)
-        w = w2[use] * huber / np.maximum(np.abs(r), huber)  # Huber weights: 1 inside the threshold
-        self.H = J.T @ (w[:, None] * J) / norm
-        self.b = J.T @ (w * r) / norm
-        self.usable = int(use.sum())
-        if photometric is not None:
-            pm = photometric
-            r, J, seen = pm.reference.residuals(rotated, world, pm.values)
-            n_seen = int(seen.sum())
-            if reference is None:
-                self.reference = (kept, n_seen)
+        self.cost = (tsdf.cost + lost * huber * (1.0 - 0.5 * huber)) / norm
+        self.H = tsdf.H / norm
+        self.b = tsdf.b / norm
+        self.usable = tsdf.usable
+        if grey is not None:
+            n_seen = int(grey.counted)
             n_ref = max(self.reference[1], n_seen, 1)
-            r, J = r[seen] / pm.sigma, J[seen] / pm.sigma
-            rho = _huber(r, pm.huber).sum() + (n_ref - n_seen) * _huber(np.array([LOST_GREY]), pm.huber)[0]
-            self.cost += pm.weight * float(rho) / n_ref
-            w = pm.weight * pm.huber / np.maximum(np.abs(r), pm.huber) / n_ref
-            self.H = self.H + J.T @ (w[:, None] * J)
-            self.b = self.b + J.T @ (w * r)
+            rho = grey.cost + (n_ref - n_seen) * _huber(LOST_GREY, pm.huber)
+            self.cost += pm.weight * rho / n_ref
+            self.H = self.H + pm.weight / n_ref * grey.H
+            self.b = self.b + pm.weight / n_ref * grey.b
 
 
 def refinement_costs(volume: SparseVolume, points_cam: np.ndarray, poses: list[np.ndarray], huber: float = 0.3,
