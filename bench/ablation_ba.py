@@ -119,7 +119,7 @@ def run_variant(args, poses, ok, mode: str, k: float) -> tuple[float, str]:
     cfg = load_config(config="synthetic", overrides=[*args.set, f"ba.mode={mode}", f"ba.amplification={k}"])
     recon = Reconstruction(cfg, given, residual=True, threaded=False)
     recon.run(frames)
-    extra = f", {recon.backend.refused} re-fusions"
+    extra = f", {recon.online_map.reintegrated} re-integrations"
     if args.mesh:
         extra += ", accuracy {:.2f} cm, ratio@5cm {:.3f}".format(*mesh_figures(recon, path))
     return evaluate(args, recon.poses), extra
@@ -132,7 +132,7 @@ def mesh_figures(recon, seq: Path) -> tuple[float, float]:
     from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
     from taichi_remix.mapping.mesh import mixed_mesh
 
-    mesh = mixed_mesh(recon.backend.field, 0.02)
+    mesh = mixed_mesh(recon.online_map.field, 0.02)
     truth = surface_samples(trimesh.load(seq / "gt_points.ply"), 0.01)
     m = mesh_metrics(surface_samples(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), 0.01), truth)
     return 100 * m.accuracy, m.completion_ratio_5cm

@@ -42,6 +42,7 @@ def main() -> None:
     from taichi_remix.io.sequence import open_sequence
     from taichi_remix.mapping.field import MixedField
     from taichi_remix.mapping.keyframes import KeyframeDatabase
+    from taichi_remix.pose_store import PoseStore
     from taichi_remix.mapping.mapper import Mapper
     from taichi_remix.mapping.mesh import mixed_mesh
     from taichi_remix.synth import generate, rebuild_scene
@@ -53,12 +54,13 @@ def main() -> None:
                        height=args.height)
     cfg = load_config(config="synthetic", overrides=[f"mapping.rays_per_step={args.rays}"])
     coarse = CoarseGrid(cfg.coarse)
-    db = KeyframeDatabase(cfg.mapping.keyframe_pixel_fraction, cfg.system.seed)
+    poses = PoseStore(cfg.mapping.keyframe_every)
+    db = KeyframeDatabase(poses, cfg.mapping.keyframe_pixel_fraction, cfg.system.seed)
     frames = list(open_sequence(str(seq)))
     for f in frames:
-        if cfg.mapping.is_keyframe(f.index):
+        if poses.is_keyframe(f.index):
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
-            db.add(f.depth, f.rgb, f.intrinsics, f.gt_pose, f.index)
+            db.add(f.depth, f.rgb, f.intrinsics, poses.add(f.index, f.gt_pose))
     centre = frames[0].gt_pose[:3, 3]
     truth = surface_samples(trimesh.load(seq / "gt_points.ply"), 0.01)
     scene = rebuild_scene(seq)

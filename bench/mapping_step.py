@@ -40,6 +40,7 @@ def main() -> None:
     from taichi_remix.io.sequence import open_sequence
     from taichi_remix.mapping.field import MixedField
     from taichi_remix.mapping.keyframes import KeyframeDatabase
+    from taichi_remix.pose_store import PoseStore
     from taichi_remix.mapping.mapper import Mapper
     from taichi_remix.volume.coarse import CoarseGrid
 
@@ -47,12 +48,13 @@ def main() -> None:
                                     noise="none", seed=0))
     base = load_config(preset=args.preset, config="synthetic")
     coarse = CoarseGrid(base.coarse)
-    db = KeyframeDatabase(base.mapping.keyframe_pixel_fraction, base.system.seed)
+    poses = PoseStore(base.mapping.keyframe_every)
+    db = KeyframeDatabase(poses, base.mapping.keyframe_pixel_fraction, base.system.seed)
     frames = list(open_sequence(seq))
     for f in frames:
-        if base.mapping.is_keyframe(f.index):
+        if poses.is_keyframe(f.index):
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
-            db.add(f.depth, f.rgb, f.intrinsics, f.gt_pose, f.index)
+            db.add(f.depth, f.rgb, f.intrinsics, poses.add(f.index, f.gt_pose))
 
     mappers = {}
     for name, kernel in (("reference", "torch"), ("ours", base.residual.hash_kernel)):

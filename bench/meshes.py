@@ -98,7 +98,7 @@ def measure(seq_path: str, poses: str, preset: str, overrides: list[str]) -> Non
     every = range(0, len(seq), 5)
     truth = culled_samples(read_ply(Path(seq_path) / "gt_mesh.ply"),
                            lambda: ((seq[i].depth, truth_poses[i]) for i in every), seq.intrinsics)
-    field = recon.backend.field
+    field = recon.online_map.field
     network_bytes = sum(p.numel() * p.element_size() for p in field.network.parameters())
     coarse_bytes = field.coarse.volume.memory().bytes
     meshes = (

@@ -71,7 +71,7 @@ def soak(path: str, args) -> dict:
                   "coarse_stored_mib": fusion.coarse.stored_bytes() / 2**20,
                   "fine_blocks": fusion.fine.memory().blocks if fusion.fine is not None else 0,
                   "moving_blocks": moving.memory().blocks if moving is not None else 0,
-                  "keyframes": len(recon.backend.keyframes) if recon.backend is not None else 0}
+                  "keyframes": len(recon.online_map.keyframes) if recon.online_map is not None else 0}
         samples.append(sample)
         print(f"[{path}] frame {n}: RSS {sample['rss_mib']:.0f} MiB, coarse {sample['coarse_blocks']} blocks, "
               f"fine {sample['fine_blocks']}, moving {sample['moving_blocks']}, "

@@ -87,8 +87,7 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
     the run read), tracking.csv (per-frame fitness, valid points, flags, final search size, search
     iterations), timings.csv
     profile.csv (the time of every stage, see --profile) and, with the residual, mapping.csv
-    (milliseconds and losses of every mapping and BA step) and
-    checkpoint/residual.pt (network, optimiser and pose-model state); then evaluates it like
+    (milliseconds and losses of every mapping and BA step); then evaluates it like
     taichi-remix eval: metrics.json (with timing and peak memory), trajectory.png, mesh_error.ply,
     views/.
 
@@ -133,7 +132,7 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
             click.echo(f"where the time went ({run.recon.next_frame} frames; the mapping worker's sections "
                        f"overlap the frontend's):\n{PROFILE.table(run.recon.next_frame)}")
         if stop.signal is not None:
-            steps = run.recon.backend.final_steps_done if run.recon.backend is not None else 0
+            steps = run.recon.online_map.final_steps_done if run.recon.online_map is not None else 0
             click.echo(f"taichi-remix: {signal.Signals(stop.signal).name} during the final mapping pass: it "
                        f"stopped after {steps} steps and every output holds the state reached", err=True)
             sys.exit(128 + stop.signal)
@@ -297,7 +296,7 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
             n = recon.next_frame
             if report.losses:
                 status["map"] = (f"map loss {report.losses['total']:.4f} "
-                                 f"({recon.backend.ms_per_step('map'):.0f} ms/step)")
+                                 f"({recon.online_map.ms_per_step('map'):.0f} ms/step)")
             if truth is not None and recon.pose_source.tracks and n % ATE_EVERY == 0 and n >= 3:
                 try:
                     status["ate"] = f"ATE {100 * ate(recon.timestamps, recon.frontend_poses, *truth).rmse:.2f} cm"
@@ -315,7 +314,7 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
 
         final = []  # the final pass's own bar, once it starts
 
-        def on_backend(activity):
+        def on_mapping(activity):
             if activity is not None and activity.label == "final pass":
                 if not final:
                     bar.close()
@@ -324,12 +323,12 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
                 if activity.done == activity.total:
                     final[0].close()
                 return
-            status["backend"] = f"waiting for {activity}" if activity is not None else ""
+            status["mapping"] = f"waiting for {activity}" if activity is not None else ""
             bar.set_postfix_str(", ".join(v for v in status.values() if v))
 
         frames = _readable_frames(sequence, first, run.cfg.system.max_unreadable_frames)
         return recon.run(frames, on_frame, checkpoint=run.folder.checkpoint, should_stop=should_stop,
-                         on_backend=on_backend).finished
+                         on_mapping=on_mapping).finished
 
 
 def _readable_frames(sequence: Sequence, first: int, limit: int) -> Iterator[Frame]:
@@ -382,7 +381,7 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
     from taichi_remix.io.atomic import write_text_atomic
     from taichi_remix.run_folder import frame_ranges, ground_truth_mesh, run_info
 
-    recon, folder, mapping = run.recon, run.folder.path, run.recon.backend
+    recon, folder, mapping = run.recon, run.folder.path, run.recon.online_map
     if recon.mesh_source == "coarse":
         warn("the mixed field never started (no keyframe was mapped): mesh.ply is the coarse grid's mesh")
     written = run.folder.save_outputs(recon)
@@ -390,7 +389,7 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
         click.echo(f"mapping: {mapping.steps('map')} steps, median {mapping.ms_per_step('map'):.0f} ms/step, "
                    f"then {mapping.steps('final')} final steps; "
                    f"BA ({run.cfg.ba.mode}): {mapping.steps('ba')} steps, median "
-                   f"{mapping.ms_per_step('ba'):.0f} ms/step, {mapping.refused} keyframe re-fusions"
+                   f"{mapping.ms_per_step('ba'):.0f} ms/step, {mapping.reintegrated} keyframe re-integrations"
                    + (f"; worker overlap {100 * recon.overlap:.0f} %" if recon.threaded else ""))
     info = run_info(run.cfg, recon, recon.wall_s, run.backend)
     tracking = recon.pose_source.tracks

@@ -130,7 +130,7 @@ class CoarseGridConfig:
     trunc: float = 0.2
     """Truncation distance c_trunc in metres."""
     max_weight: float = math.inf
-    """Cap on the accumulated weight per voxel (.inf keeps re-fusing corrected frames exact)."""
+    """Cap on the accumulated weight per voxel (.inf keeps re-integrating corrected frames exact)."""
     keyframe_depth_downsample: int = 4
     """Keyframe depth is kept at 1/this resolution so frames can be de- and re-integrated after BA."""
 
@@ -174,7 +174,7 @@ class MappingConfig:
     """Online training of the residual from the keyframe database."""
 
     keyframe_every: int = 5
-    """Every K-th frame becomes a keyframe (:meth:`is_keyframe`)."""
+    """Every K-th frame (by index) becomes a keyframe when it is fused (:class:`~taichi_remix.pose_store.PoseStore`)."""
     keyframe_pixel_fraction: float = 0.05
     """Fraction of a keyframe's valid-depth pixels kept in the database."""
     map_every: int = 5
@@ -214,11 +214,6 @@ class MappingConfig:
     w_smooth: float = 1e-6
     """Weight of the hash-feature smoothness loss (1e-6 rooms to 1e-3 buildings)."""
 
-    def is_keyframe(self, index: int) -> bool:
-        """Whether frame ``index`` (its place in the sequence as read) is a keyframe: the one rule the
-        coarse grid's fusion, the keyframe database and the benches follow."""
-        return index % self.keyframe_every == 0
-
 
 @dataclass
 class BAConfig:
@@ -242,8 +237,9 @@ class BAConfig:
     """Gradient amplification k: the coarse TSDF is clamped to [-k, k] during BA (1 = off, 2 buildings)."""
     index_horizon: int = 4
     """Keyframe count the MLP's index input is first normalised by (doubles when exceeded; see ba.py)."""
-    refuse: bool = True
-    """Re-fuse keyframes that BA moved into the coarse grid at their corrected poses."""
+    reintegrate: bool = True
+    """Move the keyframes BA moved in the coarse grid too: remove each at its old pose and integrate it at
+    the corrected one."""
 
 
 @dataclass

@@ -186,7 +186,7 @@ HASH_COPIES = 4
 KEYFRAME_RAY_BYTES = 4 * (3 + 1 + 3) + 8
 """Bytes of one stored keyframe ray: direction, depth and colour (float32), keyframe id (int64)."""
 KEYFRAME_PIXEL_BYTES = 4 * (1 + 3)
-"""Bytes per kept pixel of the coarse grid's keyframe images (depth and colour, for re-fusion)."""
+"""Bytes per kept pixel of the coarse grid's keyframe images (depth and colour, for re-integration)."""
 MEMORY_SHARE = 0.8
 """What a run may plan to use of the machine's memory (the volumes, bounded at 1 GiB each, come on top)."""
 

@@ -84,6 +84,10 @@ def _coerce(value: Any, tp: Any) -> Any:
     raise TypeError
 
 
+RENAMED_KEYS = {"ba.refuse": "ba.reintegrate"}
+"""Keys of earlier versions and their names now (a config using one gets the new name in its error)."""
+
+
 def _apply(cfg: Config, section: str, key: str, value: Any, source: str, sources: dict[str, str]) -> None:
     sections = _sections()
     if section not in sections:
@@ -91,6 +95,9 @@ def _apply(cfg: Config, section: str, key: str, value: Any, source: str, sources
     sub = getattr(cfg, section)
     hints = typing.get_type_hints(type(sub))
     if key not in hints:
+        renamed = RENAMED_KEYS.get(f"{section}.{key}")
+        if renamed:
+            raise UserError(f"config key '{section}.{key}' ({source}) is now '{renamed}'")
         raise UserError(f"unknown config key '{section}.{key}' ({source}); keys of {section}: "
                         f"{', '.join(hints)}")
     try:

@@ -3,8 +3,8 @@
 The fine mesh comes from a static :class:`~taichi_remix.volume.sparse.SparseVolume` at the moving
 volume's resolution covering the whole sequence (the explicit result a TSDF-fusion user expects; runs
 with the residual mesh the mixed field instead and leave it out: its memory grows with the scene at
-1 cm); the coarse mesh from the global coarse grid, which fuses every keyframe (``mapping.keyframe_every``) at
-reduced resolution so that bundle adjustment can later re-fuse them.
+1 cm); the coarse mesh from the global coarse grid, which fuses every keyframe at reduced resolution so that
+bundle adjustment can later re-integrate them.
 """
 
 import time
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import Config, MappingConfig
+from .config import Config
 from .io.frame import Frame
 from .profiling import section
 from .volume.coarse import CoarseGrid
@@ -39,8 +39,6 @@ class KnownPoseFusion:
     fine: SparseVolume | None
     """The fine fusion volume, or None when the run does not keep one."""
     coarse: CoarseGrid
-    mapping: MappingConfig
-    """Says which frames are keyframes (fused into the coarse grid)."""
     timings: list[FrameTiming] = field(default_factory=list)
 
     @classmethod
@@ -48,20 +46,19 @@ class KnownPoseFusion:
         mv = cfg.moving_volume
         volume = SparseVolume(mv.voxel_size, mv.trunc_voxels * mv.voxel_size, mv.max_weight,
                               extent=(FINE_EXTENT,) * 3, with_color=True) if fine else None
-        return cls(volume, CoarseGrid(cfg.coarse), cfg.mapping)
+        return cls(volume, CoarseGrid(cfg.coarse))
 
-    def add(self, frame: Frame, pose: np.ndarray, coarse_pose: np.ndarray | None = None) -> None:
-        """Fuse ``frame`` at camera-to-world ``pose`` (into the coarse grid too when it is a keyframe, at
-        ``coarse_pose`` when given: the pose carried by bundle adjustment's latest correction)."""
+    def add(self, frame: Frame, pose: np.ndarray, keyframe_pose: np.ndarray | None = None) -> None:
+        """Fuse ``frame`` at camera-to-world ``pose``; a keyframe also into the coarse grid, at its
+        ``keyframe_pose`` (the pose store's corrected pose)."""
         t0 = time.perf_counter()
         if self.fine is not None:
             with section("fine volume"):
                 self.fine.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
         t1 = time.perf_counter()
-        if self.mapping.is_keyframe(frame.index):
+        if keyframe_pose is not None:
             with section("coarse grid"):
-                self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics,
-                                      pose if coarse_pose is None else coarse_pose)
+                self.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics, keyframe_pose)
         t2 = time.perf_counter()
         self.timings.append(FrameTiming(frame.index, frame.timestamp, 1e3 * (t1 - t0), 1e3 * (t2 - t1)))
 

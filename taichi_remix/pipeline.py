@@ -24,6 +24,7 @@ from .fusion import KnownPoseFusion
 from .geometry import interpolate_pose, invert
 from .io.frame import Frame
 from .pose_source import PoseSource
+from .pose_store import PoseStore
 from .profiling import section
 from .tracking.tracker import Tracker
 from .volume.moving import MovingVolume
@@ -44,6 +45,8 @@ class TrackedFrame:
     """Largest final search size over the six dimensions (how far the search still looked)."""
     iterations: int = 0
     """Iterations of the randomized search (how hard the frame was)."""
+    keyframe: int | None = None
+    """Its id in the pose store when the frame became a keyframe."""
 
 
 @dataclass
@@ -53,33 +56,51 @@ class ExplicitPipeline:
     cfg: Config
     fusion: KnownPoseFusion
     tracker: Tracker
+    pose_store: PoseStore
+    """The run's keyframes: a fused frame the store makes one is fused into the coarse grid at its corrected
+    pose (the fine and moving volumes keep the tracked pose)."""
     moving: MovingVolume | None = None
     frames: list[TrackedFrame] = field(default_factory=list)
-    good_poses: list[np.ndarray] = field(default_factory=list)
-    """The last two well-tracked poses (the start of the next search)."""
     pose_source: PoseSource = field(default_factory=PoseSource)
     """Where the poses come from: tracked (the default), or known (ground truth or given) and fused at."""
-    coarse_correction: np.ndarray = field(default_factory=lambda: np.eye(4))
-    """Left-multiplied onto a keyframe's pose when it is fused into the coarse grid (BA's latest
-    correction, set by the backend; the fine and moving volumes keep the frontend pose)."""
     out_of_range: dict[int, int] = field(default_factory=dict)
     """Depth readings outside the sensor's range (``sensor.min_depth``/``max_depth``) dropped, by frame
     index (frames that had any)."""
 
     @classmethod
-    def from_config(cls, cfg: Config, pose_source: PoseSource | None = None, fine: bool = True) -> "ExplicitPipeline":
+    def from_config(cls, cfg: Config, pose_source: PoseSource | None = None, fine: bool = True,
+                    pose_store: PoseStore | None = None) -> "ExplicitPipeline":
         """The pipeline of ``cfg`` (tracking unless ``pose_source`` knows the poses); ``fine``: keep the
-        fine fusion volume (the explicit mesh)."""
+        fine fusion volume (the explicit mesh); ``pose_store``: the run's (a new one by default)."""
         sigma = cfg.sensor.depth_sigma if cfg.tracking.noise_weights else (0.0, 0.0, 0.0)
         # a nearest-voxel lookup is off by up to half a voxel: a uniform error of sd voxel / sqrt(12)
         tracker = Tracker(cfg.tracking, depth_sigma=sigma, map_sigma=cfg.moving_volume.voxel_size / math.sqrt(12))
-        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), tracker, pose_source=pose_source or PoseSource())
+        return cls(cfg, KnownPoseFusion.from_config(cfg, fine), tracker,
+                   pose_store if pose_store is not None else PoseStore(cfg.mapping.keyframe_every),
+                   pose_source=pose_source or PoseSource())
+
+    def _good_poses(self, n: int) -> list[np.ndarray]:
+        """The poses of the last ``n`` well-tracked frames, latest first."""
+        good = []
+        for f in reversed(self.frames):
+            if f.ok:
+                good.append(f.pose)
+                if len(good) == n:
+                    break
+        return good
 
     def _initial_pose(self) -> np.ndarray:
-        last = self.good_poses[-1]
-        if self.cfg.tracking.constant_velocity and len(self.good_poses) == 2:
-            return last @ invert(self.good_poses[0]) @ last
-        return last
+        """Where the search starts: the last well-tracked pose (or its constant-velocity prediction)."""
+        good = self._good_poses(2)
+        if self.cfg.tracking.constant_velocity and len(good) == 2:
+            return good[0] @ invert(good[1]) @ good[0]
+        return good[0]
+
+    def _fuse(self, frame: Frame, tracked: TrackedFrame) -> None:
+        """Fuse a placed or well-tracked frame (a keyframe also into the coarse grid, joining the pose store)."""
+        if self.pose_store.is_keyframe(frame.index):
+            tracked.keyframe = self.pose_store.add(frame.index, tracked.pose)
+        self.fusion.add(frame, tracked.pose, None if tracked.keyframe is None else self.pose_store.pose(tracked.keyframe))
 
     def in_range(self, frame: Frame) -> Frame:
         """``frame`` without the depth readings outside the sensor's range, counted in :attr:`out_of_range`
@@ -110,20 +131,19 @@ class ExplicitPipeline:
             init = self._initial_pose()
             with section("tracking"):
                 result = self.tracker.track(frame, self.moving, init, coarse=self.fusion.coarse.volume)
-            pose = result.pose if result.ok else self.good_poses[-1]
+            pose = result.pose if result.ok else self._good_poses(1)[0]
             tracked = TrackedFrame(frame.index, frame.timestamp, pose, result.fitness, result.valid_points,
                                    result.ok, 1e3 * (time.perf_counter() - t0), float(result.search_size.max()),
                                    result.iterations)
         if tracked.ok:
             if self.lost_since is not None:
                 self._fill_gap(tracked)
-            self.good_poses = (self.good_poses + [pose])[-2:]
             self.tracker.remember(frame, pose)
             with section("fusion"):
                 with section("moving volume"):
                     self.moving.follow(pose[:3, 3])
                     self.moving.integrate(frame.depth, frame.rgb, frame.intrinsics, pose)
-                self.fusion.add(frame, pose, self.coarse_correction @ pose)
+                self._fuse(frame, tracked)
         self.frames.append(tracked)
         return tracked
 
@@ -153,12 +173,12 @@ class ExplicitPipeline:
     def _fuse_at_known_pose(self, frame: Frame) -> TrackedFrame:
         pose = self.pose_source.pose_of(frame)
         ok = pose is not None
-        if ok:
-            self.fusion.add(frame, pose, self.coarse_correction @ pose)
-        else:
+        if not ok:
             pose = self.frames[-1].pose if self.frames else np.eye(4)
         tracked = TrackedFrame(frame.index, frame.timestamp, pose, float("nan"), int((frame.depth > 0).sum()),
                                ok, 0.0)
+        if ok:
+            self._fuse(frame, tracked)
         self.frames.append(tracked)
         return tracked
 

@@ -37,7 +37,7 @@ class RunResult:
     tracking_s: float
     """Seconds the frontend spent (tracking and fusion)."""
     mapping_s: float
-    """Seconds the backend spent (mapping, BA, re-fusion; overlapping the frontend when threaded)."""
+    """Seconds mapping spent (mapping, BA, re-integration; overlapping the frontend when threaded)."""
     reconstruction: Reconstruction = field(repr=False)
 
     @property

@@ -73,7 +73,6 @@ class RunFolder:
     MESH = "mesh.ply"
     COARSE_MESH = "mesh_coarse.ply"
     CONFIG = "config.yaml"
-    RESIDUAL_STATE = Path("checkpoint") / "residual.pt"
 
     def __init__(self, path: Path, lock: RunLock | None = None):
         self.path = Path(path)
@@ -223,7 +222,7 @@ class RunFolder:
     def save_outputs(self, recon: Reconstruction) -> dict[str, Any]:
         """Write every output of a finished run: :meth:`save_progress`, ``mesh.ply``
         (:meth:`~taichi_remix.slam.Reconstruction.mesh`), ``mesh_coarse.ply`` and, with the mixed field,
-        ``mapping.csv`` and the mapping state; returns {name: what it holds} (meshes: their
+        ``mapping.csv``; returns {name: what it holds} (meshes: their
         :class:`~taichi_remix.volume.mesh.Mesh`)."""
         written: dict[str, Any] = {name: None for name in self.save_progress(recon)}
         mesh = recon.mesh()
@@ -232,9 +231,8 @@ class RunFolder:
         coarse.save(self.path / self.COARSE_MESH)
         written |= {self.MESH: mesh, self.COARSE_MESH: coarse}
         if recon.mesh_source == "mixed":
-            recon.backend.save(self.path / self.RESIDUAL_STATE)
-            write_text_atomic(self.path / "mapping.csv", recon.backend.csv())
-            written |= {"mapping.csv": None, str(self.RESIDUAL_STATE): None}
+            write_text_atomic(self.path / "mapping.csv", recon.online_map.csv())
+            written |= {"mapping.csv": None}
         return written
 
 
@@ -336,7 +334,7 @@ def run_info(cfg: Config, recon: Reconstruction, wall_s: float, backend: Backend
     """
     n = len(recon.timestamps)
     flagged = recon.frontend.flagged()
-    busy = recon.backend.busy_s if recon.backend is not None else 0.0
+    busy = recon.online_map.busy_s if recon.online_map is not None else 0.0
     return {"frames": n, "wall_s": wall_s, "total_fps": n / wall_s if wall_s > 0 else None,
             "tracking_fps": n / recon.frontend_s if recon.frontend_s > 0 else None,
             "mapping_fps": n / busy if busy > 0 else None, "tracking_s": recon.frontend_s, "mapping_s": busy,

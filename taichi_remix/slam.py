@@ -1,17 +1,22 @@
-"""The online loop of a run: the frontend tracks and fuses every frame, the backend learns the mixed
+"""The online loop of a run: the frontend tracks and fuses every frame, mapping learns the mixed
 map and adjusts the keyframe poses beside it.
 
 Frontend (the calling thread): :class:`~taichi_remix.pipeline.ExplicitPipeline` (tracking against the
 moving volume, fine and coarse fusion; or fusion at ground-truth poses). Backend:
-:class:`~taichi_remix.mapping.online.OnlineMap` (keyframes, mapping, BA, re-fusion), run either inline
+:class:`~taichi_remix.mapping.online.OnlineMap` (keyframes, mapping, BA, re-integration), run either inline
 after each frame (``system.deterministic``: one thread, reproducible) or in a worker thread fed through a
 queue. The frontend never runs more than ``system.max_lead_frames`` frames ahead of the oldest frame the
 worker has not finished.
 
 Threads and Taichi: Taichi 1.7.4 is not thread-safe and holds the GIL while a kernel runs, so every
 Taichi call runs under :data:`~taichi_remix.backend.TAICHI_LOCK` (the frontend holds it for a whole
-frame; the worker for each coarse-grid query and re-fusion). The two threads overlap where torch
-computes without the GIL; :attr:`Reconstruction.overlap` measures how much.
+frame; the coarse grid, which both threads use, takes it in its own methods and queries, and the hash
+grid's kernels take it too). The two threads overlap where torch computes without the GIL;
+:attr:`Reconstruction.overlap` measures how much.
+
+Poses: the run's :class:`~taichi_remix.pose_store.PoseStore` holds every keyframe's tracked and
+corrected pose. The frontend adds keyframes there and carries new frames by its correction; mapping
+takes keyframes from it and writes bundle adjustment's poses back.
 
 Checkpoints: :meth:`Reconstruction.checkpoint` pickles the whole run at a frame boundary (volumes as their
 blocks, networks, optimisers, keyframes, random generators, poses, the next frame's index) once the
@@ -46,6 +51,7 @@ from .io.atomic import atomic_path
 from .io.frame import Frame
 from .pipeline import ExplicitPipeline, TrackedFrame
 from .pose_source import PoseSource
+from .pose_store import PoseStore
 from .profiling import section
 from .result import RunResult
 from .volume.mesh import Mesh, extract_mesh
@@ -61,11 +67,11 @@ class Progress:
     tracked: TrackedFrame
     frame: Frame
     losses: dict[str, float] | None
-    """The last backend step's losses, when the backend ran since the previous report."""
+    """The last mapping step's losses, when mapping ran since the previous report."""
 
 
 class Reconstruction:
-    """One run's frontend and (optional) backend.
+    """One run's frontend and (optional) mapping.
 
     Taichi is initialised first (:func:`~taichi_remix.backend.init_backend` with its defaults) unless it is
     already.
@@ -77,7 +83,7 @@ class Reconstruction:
             :class:`~taichi_remix.pose_source.PoseSource`.
         residual: learn the mixed field (and run BA, unless ``ba.mode`` is none); None follows
             ``residual.enabled``.
-        threaded: run the backend in a worker thread; None follows ``not system.deterministic``.
+        threaded: run mapping in a worker thread; None follows ``not system.deterministic``.
     """
 
     def __init__(self, cfg: Config, poses: PoseSource | str | np.ndarray = "tracked", residual: bool | None = None,
@@ -86,14 +92,17 @@ class Reconstruction:
             init_backend()
         self.cfg = cfg
         self.residual = cfg.residual.enabled if residual is None else bool(residual)
-        self.frontend = ExplicitPipeline.from_config(cfg, PoseSource.of(poses), fine=not self.residual)
+        self.pose_store = PoseStore(cfg.mapping.keyframe_every)
+        """The run's keyframes and their tracked and corrected poses (the frontend adds, BA corrects)."""
+        self.frontend = ExplicitPipeline.from_config(cfg, PoseSource.of(poses), fine=not self.residual,
+                                                     pose_store=self.pose_store)
         self.threaded = (not cfg.system.deterministic) if threaded is None else bool(threaded)
-        self.backend = None
+        self.online_map = None
         if self.residual:
             from .mapping.online import OnlineMap
 
             threads = cfg.system.mapping_threads or (1 if self.threaded else None)
-            self.backend = OnlineMap(cfg, self.frontend.fusion.coarse, threads=threads)
+            self.online_map = OnlineMap(cfg, self.frontend.fusion.coarse, self.pose_store, threads=threads)
         self._worker: _Worker | None = None
         self.frontend_s = 0.0
         """Seconds the frontend spent on frames."""
@@ -101,37 +110,37 @@ class Reconstruction:
         """Seconds from the first frame to the end of :meth:`finish`."""
         self._t0: float | None = None
         self._finished = False
-        self.on_backend: Callable[[Activity | None], None] | None = None
-        """The ``on_backend`` of the :meth:`run` in progress."""
+        self.on_mapping: Callable[[Activity | None], None] | None = None
+        """The ``on_mapping`` of the :meth:`run` in progress."""
         self.owner: dict[str, str] = {}
         """What the run folder writing this reconstruction recorded about it (its run id, the sequence's
         fingerprint), saved in every checkpoint with the package version: a resume checks them."""
 
     def process(self, frame: Frame) -> Progress:
-        """Track (or place) and fuse one frame, then hand it to the backend."""
-        frame = self.frontend.in_range(frame)  # the backend maps what the frontend fuses
+        """Track (or place) and fuse one frame, then hand it to mapping."""
+        frame = self.frontend.in_range(frame)  # mapping maps what the frontend fuses
         if self._t0 is None:
             self._t0 = time.perf_counter()
         t0 = time.perf_counter()
+        correction = self.pose_store.correction  # the one BA's worker may replace meanwhile
         with TAICHI_LOCK:
-            if self.backend is not None:
-                self.frontend.coarse_correction = self.backend.correction
             tracked = self.frontend.track_and_fuse(frame)
         self.frontend_s += time.perf_counter() - t0
         losses = None
-        if self.backend is not None and tracked.ok:
-            map_pose = self.frontend.coarse_correction @ tracked.pose
+        if self.online_map is not None and tracked.ok:
+            keyframe = tracked.keyframe
+            map_pose = correction @ tracked.pose if keyframe is None else self.pose_store.pose(keyframe)
             if self.threaded:
                 if self._worker is None:
-                    self._worker = _Worker(self.backend, self.cfg.system.max_lead_frames)
-                losses = self._worker.submit(frame, tracked.pose, map_pose, self.on_backend)
+                    self._worker = _Worker(self.online_map, self.cfg.system.max_lead_frames)
+                losses = self._worker.submit(frame, map_pose, keyframe, self.on_mapping)
             else:
-                losses = self.backend.on_frame(frame, tracked.pose, map_pose)
+                losses = self.online_map.on_frame(frame, map_pose, keyframe)
         return Progress(tracked, frame, losses)
 
     def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None,
             checkpoint: str | os.PathLike | None = None, should_stop: Callable[[], bool] | None = None,
-            on_backend: Callable[[Activity | None], None] | None = None) -> RunResult:
+            on_mapping: Callable[[Activity | None], None] | None = None) -> RunResult:
         """Process every frame (a :class:`~taichi_remix.io.frame.Sequence` or any iterable of frames;
         calling ``progress`` after each), then :meth:`finish`.
 
@@ -142,7 +151,7 @@ class Reconstruction:
             should_stop: asked after each frame; True stops the run there (after a checkpoint), without
                 the final mapping pass; asked again before each final-pass step, True ends that pass
                 there (:attr:`~taichi_remix.mapping.online.OnlineMap.final_steps_done` says how far it got).
-            on_backend: told what the backend is doing (:attr:`OnlineMap.activity`) every
+            on_mapping: told what mapping is doing (:attr:`OnlineMap.activity`) every
                 :data:`WAIT_REPORT_S` while the frontend waits for it, and before each final-pass step.
 
         Returns:
@@ -153,7 +162,7 @@ class Reconstruction:
         every = self.cfg.system.checkpoint_every * self.cfg.mapping.keyframe_every if checkpoint else 0
         seconds = self.cfg.system.checkpoint_seconds if checkpoint else 0.0
         last = time.perf_counter()
-        self.on_backend = on_backend
+        self.on_mapping = on_mapping
         try:
             for frame in frames:
                 report = self.process(frame)
@@ -172,13 +181,13 @@ class Reconstruction:
             self.stop()
             raise
         finally:
-            self.on_backend = None
-        self.finish(on_backend, should_stop)
+            self.on_mapping = None
+        self.finish(on_mapping, should_stop)
         return self.result()
 
     def result(self, finished: bool = True) -> RunResult:
         """What the run has produced so far (:meth:`run` returns it)."""
-        busy = self.backend.busy_s if self.backend is not None else 0.0
+        busy = self.online_map.busy_s if self.online_map is not None else 0.0
         return RunResult(finished, self.timestamps, self.poses, self.frontend_poses, list(self.frontend.frames),
                          self.wall_s, self.frontend_s, busy, self)
 
@@ -191,7 +200,7 @@ class Reconstruction:
     def mesh_source(self) -> str:
         """What :meth:`mesh` meshes: ``mixed`` (the residual ran), ``fine`` (the fine TSDF volume, residual
         off) or ``coarse`` (the residual never started: no keyframe was mapped)."""
-        if self.backend is not None and self.backend.field is not None:
+        if self.online_map is not None and self.online_map.field is not None:
             return "mixed"
         return "fine" if self.frontend.fusion.fine is not None else "coarse"
 
@@ -203,7 +212,7 @@ class Reconstruction:
             if source == "mixed":
                 from .mapping.mesh import mixed_mesh
 
-                return mixed_mesh(self.backend.field)
+                return mixed_mesh(self.online_map.field)
             return extract_mesh(self.frontend.fusion.fine if source == "fine" else self.frontend.fusion.coarse.volume)
 
     def coarse_mesh(self) -> Mesh:
@@ -224,7 +233,7 @@ class Reconstruction:
                 failed (one line; the previous checkpoint stays).
         """
         if self._worker is not None:
-            self._worker.drain(self.on_backend)
+            self._worker.drain(self.on_mapping)
         with section("checkpoint"):
             return self._save(Path(path))
 
@@ -266,7 +275,7 @@ class Reconstruction:
     def __getstate__(self) -> dict:
         state = dict(vars(self))
         state["_worker"] = None
-        state["on_backend"] = None
+        state["on_mapping"] = None
         state["_t0"] = None
         state["_elapsed"] = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
         return state
@@ -284,17 +293,17 @@ class Reconstruction:
             with contextlib.suppress(BaseException):
                 worker.close()
 
-    def finish(self, on_backend: Callable[[Activity | None], None] | None = None,
+    def finish(self, on_mapping: Callable[[Activity | None], None] | None = None,
                should_stop: Callable[[], bool] | None = None) -> None:
-        """Wait for the backend to take in every submitted frame (re-raising a worker failure), then run
-        its final mapping steps (:meth:`~taichi_remix.mapping.online.OnlineMap.finish`); ``on_backend``
+        """Wait for mapping to take in every submitted frame (re-raising a worker failure), then run
+        its final mapping steps (:meth:`~taichi_remix.mapping.online.OnlineMap.finish`); ``on_mapping``
         and ``should_stop`` as in :meth:`run`."""
         if self._worker is not None:
             worker, self._worker = self._worker, None
-            worker.close(on_backend)
-        if self.backend is not None and not self._finished:
+            worker.close(on_mapping)
+        if self.online_map is not None and not self._finished:
             self._finished = True
-            self.backend.finish(on_backend, should_stop)
+            self.online_map.finish(on_mapping, should_stop)
         if self._t0 is not None:
             self.wall_s = time.perf_counter() - self._t0
 
@@ -310,39 +319,37 @@ class Reconstruction:
     @property
     def poses(self) -> np.ndarray:
         """[N, 4, 4] final poses: frontend poses carried by BA's keyframe corrections (``traj.txt``)."""
-        if self.backend is None:
-            return self.frontend_poses
         indices = np.array([f.index for f in self.frontend.frames])
-        return self.backend.refined(indices, self.frontend_poses)
+        return self.pose_store.refined(indices, self.frontend_poses)
 
     @property
     def overlap(self) -> float:
-        """Share of the shorter of frontend and backend time that ran at the same time as the other
-        (0: strictly one after the other, 1: fully hidden); nan without a backend."""
-        if self.backend is None or not self.wall_s:
+        """Share of the shorter of frontend and mapping time that ran at the same time as the other
+        (0: strictly one after the other, 1: fully hidden); nan without mapping."""
+        if self.online_map is None or not self.wall_s:
             return float("nan")
-        shorter = min(self.frontend_s, self.backend.busy_s)
+        shorter = min(self.frontend_s, self.online_map.busy_s)
         if shorter <= 0:
             return float("nan")
-        return float(np.clip((self.frontend_s + self.backend.busy_s - self.wall_s) / shorter, 0.0, 1.0))
+        return float(np.clip((self.frontend_s + self.online_map.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 5
+CHECKPOINT_VERSION = 6
 CHECKPOINT_SPACE_MARGIN = 1.2
 """A checkpoint is written only with this many times the previous one's size free on its disk."""
 
 WAIT_REPORT_S = 0.5
-"""Seconds between reports of what the backend does while the frontend waits for it."""
+"""Seconds between reports of what mapping does while the frontend waits for it."""
 
 
 class _Worker:
-    """The backend in a thread: frames in through a queue, the frontend held back to a bounded lead.
+    """The mapping in a thread: frames in through a queue, the frontend held back to a bounded lead.
 
-    While the frontend waits for it, the backend may use every torch thread (``backend.frontend_idle``).
+    While the frontend waits for it, mapping may use every torch thread (``mapping.frontend_idle``).
     """
 
-    def __init__(self, backend, max_lead: int):
-        self.backend = backend
+    def __init__(self, online_map, max_lead: int):
+        self.online_map = online_map
         self.max_lead = max(1, int(max_lead))
         self.jobs: queue.Queue = queue.Queue()
         self.pending: list[int] = []
@@ -350,7 +357,7 @@ class _Worker:
         self.cond = threading.Condition()
         self.error: BaseException | None = None
         self.last: dict[str, float] | None = None
-        self.thread = threading.Thread(target=self._loop, name="taichi-remix-backend", daemon=True)
+        self.thread = threading.Thread(target=self._loop, name="taichi-remix-mapping", daemon=True)
         self.thread.start()
 
     def _loop(self) -> None:
@@ -358,10 +365,10 @@ class _Worker:
             job = self.jobs.get()
             if job is None:
                 return
-            frame, pose, map_pose = job
+            frame, map_pose, keyframe = job
             try:
                 if self.error is None:
-                    losses = self.backend.on_frame(frame, pose, map_pose)
+                    losses = self.online_map.on_frame(frame, map_pose, keyframe)
                     if losses is not None:
                         self.last = losses
             except BaseException as e:  # handed to the frontend thread, which re-raises it
@@ -374,44 +381,44 @@ class _Worker:
         if self.error is not None:
             raise self.error
 
-    def _wait(self, ready: Callable[[], bool], on_backend: Callable[[Activity | None], None] | None) -> None:
-        """Block (holding ``cond``) until ``ready()``, telling ``on_backend`` what the backend does meanwhile."""
+    def _wait(self, ready: Callable[[], bool], on_mapping: Callable[[Activity | None], None] | None) -> None:
+        """Block (holding ``cond``) until ``ready()``, telling ``on_mapping`` what mapping does meanwhile."""
         if ready():
             return
-        self.backend.frontend_idle = True
+        self.online_map.frontend_idle = True
         try:
             while not self.cond.wait_for(ready, timeout=WAIT_REPORT_S):
-                if on_backend is not None:
-                    on_backend(self.backend.activity)
+                if on_mapping is not None:
+                    on_mapping(self.online_map.activity)
         finally:
-            self.backend.frontend_idle = False
-            if on_backend is not None:
-                on_backend(None)
+            self.online_map.frontend_idle = False
+            if on_mapping is not None:
+                on_mapping(None)
 
-    def submit(self, frame: Frame, pose: np.ndarray, map_pose: np.ndarray,
-               on_backend: Callable[[Activity | None], None] | None = None) -> dict[str, float] | None:
-        """Queue a frame; block while the oldest unfinished frame is ``max_lead`` frames behind it.
-        Returns the losses the worker reported since the last call."""
+    def submit(self, frame: Frame, map_pose: np.ndarray, keyframe: int | None,
+               on_mapping: Callable[[Activity | None], None] | None = None) -> dict[str, float] | None:
+        """Queue a frame (:meth:`OnlineMap.on_frame`'s arguments); block while the oldest unfinished frame is
+        ``max_lead`` frames behind it. Returns the losses the worker reported since the last call."""
         self._raise()
         with self.cond:
             self.pending.append(frame.index)
-            self.jobs.put((frame, pose, map_pose))
+            self.jobs.put((frame, map_pose, keyframe))
             self._wait(lambda: not self.pending or frame.index - self.pending[0] < self.max_lead
-                       or self.error is not None, on_backend)
+                       or self.error is not None, on_mapping)
         self._raise()
         losses, self.last = self.last, None
         return losses
 
-    def drain(self, on_backend: Callable[[Activity | None], None] | None = None) -> None:
+    def drain(self, on_mapping: Callable[[Activity | None], None] | None = None) -> None:
         """Wait until the worker has finished every submitted frame (re-raising its failure)."""
         with self.cond:
-            self._wait(lambda: not self.pending or self.error is not None, on_backend)
+            self._wait(lambda: not self.pending or self.error is not None, on_mapping)
         self._raise()
 
-    def close(self, on_backend: Callable[[Activity | None], None] | None = None) -> None:
+    def close(self, on_mapping: Callable[[Activity | None], None] | None = None) -> None:
         """Drain the queue (re-raising a worker failure) and stop the thread."""
         try:
-            self.drain(on_backend)
+            self.drain(on_mapping)
         finally:
             self.jobs.put(None)
             self.thread.join()

@@ -63,6 +63,7 @@ def test_written_config_loads_back_identically(tmp_path):
 @pytest.mark.parametrize("overrides, words", [
     (["tracking.iteratons=3"], "unknown config key 'tracking.iteratons'"),
     (["trackin.iterations=3"], "unknown config section 'trackin'"),
+    (["ba.refuse=false"], "config key 'ba.refuse' (--set ba.refuse=false) is now 'ba.reintegrate'"),
     (["tracking.iterations=abc"], "'tracking.iterations' expects int, got str"),
     (["tracking.iterations=2.5"], "expects int, got float"),
     (["tracking.iterations=true"], "expects int, got bool"),

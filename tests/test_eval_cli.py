@@ -18,8 +18,7 @@ from taichi_remix.synth import generate
 pytestmark = pytest.mark.forked
 
 RUN_FILES = ("config.yaml", "run.json", "mesh.ply", "mesh_coarse.ply", "traj.txt", "traj_frontend.txt",
-             "metrics.json", "trajectory.png", "mesh_error.ply", "timings.csv", "tracking.csv", "mapping.csv",
-             "checkpoint/residual.pt")
+             "metrics.json", "trajectory.png", "mesh_error.ply", "timings.csv", "tracking.csv", "mapping.csv")
 PICTURES = ("trajectory.png", "mesh_error.ply")
 
 

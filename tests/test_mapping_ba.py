@@ -17,16 +17,18 @@ def test_outgrowing_the_index_horizon_moves_no_keyframe():
     from taichi_remix.geometry import Intrinsics
     from taichi_remix.mapping.ba import BundleAdjuster
     from taichi_remix.mapping.keyframes import KeyframeDatabase
+    from taichi_remix.pose_store import PoseStore
 
     cfg = load_config(config="synthetic", overrides=["ba.index_horizon=4", "ba.hidden=16"])
-    db = KeyframeDatabase()
+    poses = PoseStore(1)
+    db = KeyframeDatabase(poses)
     intr = Intrinsics(50.0, 50.0, 8.0, 6.0, 16, 12)
     rng = np.random.default_rng(0)
 
     def add(n):
         for _ in range(n):
             pose = se3_exp(np.concatenate([rng.normal(0, 0.5, 3), rng.normal(0, 0.2, 3)]))
-            db.add(np.ones((12, 16), np.float32), np.zeros((12, 16, 3), np.uint8), intr, pose)
+            db.add(np.ones((12, 16), np.float32), np.zeros((12, 16, 3), np.uint8), intr, poses.add(len(poses), pose))
 
     ba = BundleAdjuster(None, db, cfg)
     add(4)

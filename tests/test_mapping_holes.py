@@ -38,6 +38,7 @@ def coverage(mesh, points: np.ndarray, within: float = 0.03) -> float:
 def test_the_mixed_mesh_covers_a_hole_the_fusion_meshes_leave_open(tmp_path):
     from taichi_remix.mapping.mesh import mixed_mesh
     from taichi_remix.mapping.online import OnlineMap
+    from taichi_remix.pose_store import PoseStore
     from taichi_remix.volume.coarse import CoarseGrid
     from taichi_remix.volume.mesh import extract_mesh
     from taichi_remix.volume.sparse import SparseVolume
@@ -63,12 +64,14 @@ def test_the_mixed_mesh_covers_a_hole_the_fusion_meshes_leave_open(tmp_path):
                                                      f"mapping.rays_per_step={RAYS}"])
     coarse = CoarseGrid(cfg.coarse)
     fine = SparseVolume(0.01, 0.03, extent=(20.0, 20.0, 20.0), with_color=True)
-    mapping = OnlineMap(cfg, coarse)
+    poses = PoseStore(cfg.mapping.keyframe_every)
+    mapping = OnlineMap(cfg, coarse, poses)
     for f in blanked:
         fine.integrate(f.depth, f.rgb, f.intrinsics, f.gt_pose)
-        if cfg.mapping.is_keyframe(f.index):
+        keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
+        if keyframe is not None:
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
-        mapping.on_frame(f, f.gt_pose, f.gt_pose)
+        mapping.on_frame(f, f.gt_pose, keyframe)
     mapping.mapper.threads = 1
     for _ in range(STEPS):
         mapping.mapper.step()

@@ -1,4 +1,5 @@
-"""The keyframe ray database: pixel share, growth, world transform of sampled rays."""
+"""The keyframe ray database (pixel share, growth, world transform of sampled rays) and the pose store it
+reads its poses from (corrections, final poses)."""
 
 import numpy as np
 import pytest
@@ -6,6 +7,7 @@ import torch
 
 from taichi_remix.geometry import Intrinsics, make_pose, so3_exp
 from taichi_remix.mapping.keyframes import KeyframeDatabase, concat, sample_frame
+from taichi_remix.pose_store import PoseStore
 
 # Forked like the Taichi tests: torch work in the pytest parent process was seen to hang later forked
 # children (thread pools do not survive fork).
@@ -23,10 +25,13 @@ def frame(seed):
 
 
 def test_keeps_the_share_of_valid_pixels_and_grows():
-    db = KeyframeDatabase(0.05, seed=0)
+    poses = PoseStore(5)
+    db = KeyframeDatabase(poses, 0.05, seed=0)
     for k in range(30):  # past the initial capacity: storage doubles
         depth, rgb = frame(k)
-        assert db.add(depth, rgb, INTR, np.eye(4), frame_index=5 * k) == k
+        db.add(depth, rgb, INTR, poses.add(5 * k, np.eye(4)))
+    with pytest.raises(ValueError, match="keyframe 3 added after 30"):
+        db.add(depth, rgb, INTR, 3)
     assert len(db) == 30 and db.size == 30 * round(0.05 * 50 * 80)
     dirs, d, _ = db.rays_of(3)
     assert dirs.shape == (200, 3) and bool((d > 0).all()) and bool((dirs[:, 2] == 1).all())
@@ -34,11 +39,12 @@ def test_keeps_the_share_of_valid_pixels_and_grows():
 
 
 def test_sampled_rays_are_world_rays_that_hit_the_observed_points():
-    db = KeyframeDatabase(0.05, seed=1)
+    store = PoseStore(1)
+    db = KeyframeDatabase(store, 0.05, seed=1)
     poses = [make_pose(so3_exp(np.array([0.1 * k, -0.2, 0.3])), np.array([k, 2.0, -1.0])) for k in range(3)]
     frames = [frame(k) for k in range(3)]
-    for (depth, rgb), pose in zip(frames, poses):
-        db.add(depth, rgb, INTR, pose)
+    for k, ((depth, rgb), pose) in enumerate(zip(frames, poses)):
+        db.add(depth, rgb, INTR, store.add(k, pose))
     batch = db.sample(500, torch.Generator().manual_seed(0))
     assert batch.origins.shape == (500, 3) and batch.directions.shape == (500, 3)
     assert batch.depth.shape == (500,) and batch.rgb.shape == (500, 3) and batch.keyframe.shape == (500,)
@@ -57,7 +63,7 @@ def test_sampled_rays_are_world_rays_that_hit_the_observed_points():
         np.testing.assert_allclose(frames[k][0][v, u], batch.depth[m].numpy(), rtol=1e-6)
         np.testing.assert_allclose(frames[k][1][v, u] / 255.0, batch.rgb[m].numpy(), atol=1e-6)
     # bundle adjustment moves a keyframe: its rays follow
-    db.set_pose(1, np.eye(4))
+    store.correct({1: np.eye(4)}, 3)
     moved = db.sample(500, torch.Generator().manual_seed(0))
     m = moved.keyframe == 1
     assert torch.allclose(moved.origins[m], torch.zeros(int(m.sum()), 3))
@@ -65,9 +71,34 @@ def test_sampled_rays_are_world_rays_that_hit_the_observed_points():
 
 def test_current_frame_rays_concatenate():
     depth, rgb = frame(7)
-    db = KeyframeDatabase(0.05)
-    db.add(depth, rgb, INTR, np.eye(4))
+    poses = PoseStore(1)
+    db = KeyframeDatabase(poses, 0.05)
+    db.add(depth, rgb, INTR, poses.add(0, np.eye(4)))
     cur = sample_frame(depth, rgb, INTR, np.eye(4), 64, np.random.default_rng(0))
     both = concat(db.sample(128), cur)
     assert both.origins.shape == (192, 3) and bool((both.keyframe[128:] == -1).all())
     assert bool((both.depth > 0).all())
+
+
+def test_the_pose_store_carries_later_keyframes_and_frames_by_the_latest_correction():
+    rng = np.random.default_rng(3)
+    pose = lambda: make_pose(so3_exp(rng.normal(0, 0.3, 3)), rng.normal(0, 1.0, 3))  # noqa: E731
+    store = PoseStore(5)
+    assert [i for i in range(12) if store.is_keyframe(i)] == [0, 5, 10]
+    tracked = {i: pose() for i in (0, 3, 5, 7, 10, 12)}
+    assert store.add(0, tracked[0]) == 0 and store.add(5, tracked[5]) == 1
+    np.testing.assert_allclose(store.pose(1), tracked[5])  # no correction yet: as tracked
+    corrected = pose()
+    version = store.version
+    store.correct({1: corrected}, seen=2)  # bundle adjustment moved keyframe 1, the latest it saw
+    assert store.version > version
+    correction = corrected @ np.linalg.inv(tracked[5])
+    np.testing.assert_allclose(store.correction, correction, atol=1e-12)
+    assert store.add(10, tracked[10]) == 2
+    np.testing.assert_allclose(store.pose(2), correction @ tracked[10], atol=1e-12)  # joins the corrected map
+    frames = [0, 3, 5, 7, 10, 12]
+    final = store.refined(np.array(frames), np.stack([tracked[i] for i in frames]))
+    expected = [tracked[0], tracked[3], corrected, correction @ tracked[7], correction @ tracked[10],
+                correction @ tracked[12]]
+    np.testing.assert_allclose(final, np.stack(expected), atol=1e-9)
+    assert store.frame_indices() == [0, 5, 10]

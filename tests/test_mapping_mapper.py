@@ -26,6 +26,7 @@ def metrics(mesh, truth):
 def test_mapping_lowers_the_loss_and_the_mixed_mesh_beats_the_coarse_one(tmp_path):
     from taichi_remix.mapping.field import MixedField
     from taichi_remix.mapping.online import OnlineMap
+    from taichi_remix.pose_store import PoseStore
     from taichi_remix.mapping.mesh import mixed_mesh, render_view
     from taichi_remix.volume.coarse import CoarseGrid
 
@@ -33,12 +34,14 @@ def test_mapping_lowers_the_loss_and_the_mixed_mesh_beats_the_coarse_one(tmp_pat
     cfg = load_config(config="synthetic", overrides=["mapping.warmup_iterations=0", "mapping.map_every=0",
                                                      f"mapping.rays_per_step={RAYS}"])
     coarse = CoarseGrid(cfg.coarse)
-    mapping = OnlineMap(cfg, coarse)
+    poses = PoseStore(cfg.mapping.keyframe_every)
+    mapping = OnlineMap(cfg, coarse, poses)
     frames = list(open_sequence(str(seq)))
     for f in frames:
-        if cfg.mapping.is_keyframe(f.index):
+        keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
+        if keyframe is not None:
             coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
-        mapping.on_frame(f, f.gt_pose, f.gt_pose)
+        mapping.on_frame(f, f.gt_pose, keyframe)
     assert len(mapping.keyframes) == 4 and mapping.mapper.steps == 0
     mapper = mapping.mapper
     mapper.threads = THREADS

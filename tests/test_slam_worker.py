@@ -1,4 +1,4 @@
-"""The backend worker thread: bounded lead over the frontend, failures surface in the frontend."""
+"""The mapping worker thread: bounded lead over the frontend, failures surface in the frontend."""
 
 import time
 from types import SimpleNamespace
@@ -9,14 +9,14 @@ import pytest
 from taichi_remix.slam import _Worker
 
 
-class SlowBackend:
+class SlowMapping:
     """Stands in for OnlineMap: every 4th frame takes a while, and it records what it saw."""
 
     def __init__(self, fail_at: int | None = None):
         self.seen: list[int] = []
         self.fail_at = fail_at
 
-    def on_frame(self, frame, pose, map_pose):
+    def on_frame(self, frame, map_pose, keyframe):
         if frame.index == self.fail_at:
             raise RuntimeError("mapping failed")
         if frame.index % 4 == 0:
@@ -30,24 +30,24 @@ def _frame(i):
 
 
 def test_the_frontend_never_leads_the_worker_by_more_than_the_bound():
-    backend = SlowBackend()
-    worker = _Worker(backend, max_lead=3)
+    mapping = SlowMapping()
+    worker = _Worker(mapping, max_lead=3)
     leads = []
     for i in range(40):
-        worker.submit(_frame(i), np.eye(4), np.eye(4))
+        worker.submit(_frame(i), np.eye(4), None)
         with worker.cond:
             leads.append(i - worker.pending[0] + 1 if worker.pending else 0)
     worker.close()
-    assert backend.seen == list(range(40))  # every frame, in order
+    assert mapping.seen == list(range(40))  # every frame, in order
     assert max(leads) <= 3 and max(leads) >= 2  # it did run ahead, within the bound
     assert not worker.thread.is_alive()
 
 
 def test_a_worker_failure_is_raised_in_the_frontend():
-    worker = _Worker(SlowBackend(fail_at=5), max_lead=2)
+    worker = _Worker(SlowMapping(fail_at=5), max_lead=2)
     with pytest.raises(RuntimeError, match="mapping failed"):
         for i in range(20):
-            worker.submit(_frame(i), np.eye(4), np.eye(4))
+            worker.submit(_frame(i), np.eye(4), None)
         worker.close()
     worker.jobs.put(None)
     worker.thread.join(timeout=5)
@@ -57,15 +57,15 @@ def test_a_worker_failure_is_raised_in_the_frontend():
 def test_a_failing_frame_source_stops_the_worker_without_the_final_pass():
     from taichi_remix.slam import Reconstruction
 
-    class Backend(SlowBackend):
+    class FinishingMapping(SlowMapping):
         finished = False
 
         def finish(self):
             self.finished = True
 
     recon = Reconstruction.__new__(Reconstruction)  # only the worker bookkeeping matters here
-    recon.backend, recon._worker, recon._finished, recon._t0 = Backend(), None, False, None
-    recon._worker = _Worker(recon.backend, max_lead=2)
+    recon.online_map, recon._worker, recon._finished, recon._t0 = FinishingMapping(), None, False, None
+    recon._worker = _Worker(recon.online_map, max_lead=2)
 
     def frames():
         yield from ()
@@ -73,13 +73,13 @@ def test_a_failing_frame_source_stops_the_worker_without_the_final_pass():
 
     with pytest.raises(OSError, match="disk gone"):
         recon.run(frames())
-    assert recon._worker is None and not recon.backend.finished
+    assert recon._worker is None and not recon.online_map.finished
 
 
-def test_while_the_frontend_waits_the_backend_may_use_every_thread_and_says_what_it_does():
+def test_while_the_frontend_waits_mapping_may_use_every_thread_and_says_what_it_does():
     from taichi_remix.mapping.online import Activity
 
-    class WarmingBackend:
+    class WarmingMapping:
         """The first frame's warm-up takes 1.2 s, in steps the frontend hears about."""
 
         frontend_idle = False
@@ -88,7 +88,7 @@ def test_while_the_frontend_waits_the_backend_may_use_every_thread_and_says_what
         def __init__(self):
             self.idle_seen: list[bool] = []
 
-        def on_frame(self, frame, pose, map_pose):
+        def on_frame(self, frame, map_pose, keyframe):
             steps = 12 if frame.index == 0 else 0
             for k in range(steps):
                 self.activity = Activity("warm-up", k, steps)
@@ -97,15 +97,15 @@ def test_while_the_frontend_waits_the_backend_may_use_every_thread_and_says_what
             self.activity = None
             return None
 
-    backend = WarmingBackend()
-    worker = _Worker(backend, max_lead=2)
+    mapping = WarmingMapping()
+    worker = _Worker(mapping, max_lead=2)
     heard = []
     for i in range(3):
-        worker.submit(_frame(i), np.eye(4), np.eye(4), heard.append)
+        worker.submit(_frame(i), np.eye(4), None, heard.append)
         time.sleep(0.25)  # the frontend tracks a frame; the third submit then waits for the warm-up
     worker.close(heard.append)
     said = [str(a) for a in heard if a is not None]
     assert said and all(s.startswith("warm-up ") and s.endswith("/12") for s in said)
     assert heard[-1] is None  # the wait ended
-    assert any(backend.idle_seen) and not backend.idle_seen[0]  # all threads only once the frontend waited
-    assert backend.frontend_idle is False
+    assert any(mapping.idle_seen) and not mapping.idle_seen[0]  # all threads only once the frontend waited
+    assert mapping.frontend_idle is False

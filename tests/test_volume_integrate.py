@@ -148,7 +148,7 @@ def test_deintegration_restores_the_volume():
     assert np.all(after.weight[extra] == 0)  # blocks only b touched are empty again
 
 
-def test_coarse_grid_refuse_equals_fusing_at_the_corrected_pose():
+def test_coarse_grid_reintegrate_equals_fusing_at_the_corrected_pose():
     from taichi_remix.config import CoarseGridConfig
     from taichi_remix.volume.coarse import CoarseGrid
 
@@ -163,7 +163,7 @@ def test_coarse_grid_refuse_equals_fusing_at_the_corrected_pose():
     moved, truth = CoarseGrid(cfg), CoarseGrid(cfg)
     moved.integrate(0, other_depth, rgb, SMALL, other)
     moved.integrate(1, depth, rgb, SMALL, wrong)
-    moved.refuse(1, right)
+    moved.reintegrate(1, right)
     truth.integrate(0, other_depth, rgb, SMALL, other)
     truth.integrate(1, depth, rgb, SMALL, right)
     a, b = moved.volume.export_blocks(), truth.volume.export_blocks()

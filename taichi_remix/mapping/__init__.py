@@ -5,6 +5,6 @@
 - `mapper`: :class:`Mapper` (one Adam step of the map over rays).
 - `ba`: :class:`BundleAdjuster` (one Adam step of the keyframe poses: residual pose MLP or free poses).
 - `optimiser_state`: :class:`OptimiserState` (mapper and BA pickle their optimisers as state_dicts).
-- `online`: :class:`OnlineMap` (the run's schedule: keyframes, mapping, BA, corrections, re-fusion).
+- `online`: :class:`OnlineMap` (the run's schedule: keyframes, mapping, BA, corrections, re-integration).
 - `mesh`: :func:`mixed_mesh` (marching cubes near the coarse surface) and :func:`render_view`.
 """

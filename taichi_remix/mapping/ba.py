@@ -165,8 +165,3 @@ class BundleAdjuster(OptimiserState):
         self.step_ms.append(1e3 * (time.perf_counter() - t0))
         self.last = {k: float(v.detach()) for k, v in terms.items()}
         return self.last
-
-    def state_dict(self) -> dict:
-        return {"mode": self.mode, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "base": self.base.clone(), "horizon": self.horizon, "steps": self.steps,
-                "generator": self.generator.get_state()}

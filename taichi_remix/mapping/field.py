@@ -24,7 +24,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..backend import TAICHI_LOCK
 from ..config import Config
 from ..nn.decoder import ResidualField
 from ..profiling import section
@@ -93,9 +92,9 @@ class MixedField(torch.nn.Module):
 
     def coarse_base(self, points: Tensor, clamp: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
         """(tsdf [N] rescaled and clamped to [-clamp, clamp], rgb [N, 3], valid [N]: all 8 corners
-        observed), differentiable in the points. The Taichi query runs under :data:`~taichi_remix.backend.TAICHI_LOCK`."""
+        observed), differentiable in the points."""
         vol = self.coarse.volume
-        with section("coarse query"), TAICHI_LOCK:
+        with section("coarse query"):
             raw, rgb, valid = query(vol, points, partial=self.partial)
         return (raw * (vol.trunc / self.trunc)).clamp(-clamp, clamp), rgb, valid
 

@@ -1,8 +1,8 @@
-"""The keyframe database: a few percent of every keyframe's pixels, kept as rays, plus its pose.
+"""The keyframe database: a few percent of every keyframe's pixels, kept as rays.
 
 Rays are stored in the camera frame (direction with unit z, so a sample's distance along the ray is its
-depth) with their observed depth and colour; the pose stays separate, one per keyframe, so that bundle
-adjustment can later move a keyframe without touching its rays. Storage grows by amortised doubling: the
+depth) with their observed depth and colour; the poses are the run's :class:`~taichi_remix.pose_store.PoseStore`'s,
+so that bundle adjustment moves a keyframe without touching its rays. Storage grows by amortised doubling: the
 sequence length need not be known in advance (one of the authors' code's limits).
 """
 
@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from ..geometry import Intrinsics, pixel_rays
+from ..pose_store import PoseStore
 
 
 @dataclass(frozen=True)
@@ -58,29 +59,35 @@ def to_world(pose: Tensor, dirs_cam: Tensor) -> tuple[Tensor, Tensor]:
 
 
 class KeyframeDatabase:
-    """Rays of every keyframe (``fraction`` of its valid-depth pixels, seeded) and the keyframe poses.
+    """Rays of every keyframe (``fraction`` of its valid-depth pixels, seeded), at the poses of ``poses``.
 
     Args:
+        poses: the run's keyframes and their poses (the database holds the rays of a prefix of them: the
+            keyframes the mapping thread has taken in).
         fraction: share of a keyframe's valid-depth pixels kept (``mapping.keyframe_pixel_fraction``).
         seed: seed of the pixel choice.
     """
 
-    def __init__(self, fraction: float = 0.05, seed: int = 0):
+    def __init__(self, poses: PoseStore, fraction: float = 0.05, seed: int = 0):
+        self.store = poses
         self.fraction = float(fraction)
         self.rng = np.random.default_rng(seed)
         self.size = 0
+        self._count = 0
         self._dirs = torch.empty(0, 3)
         self._depth = torch.empty(0)
         self._rgb = torch.empty(0, 3)
         self._kf = torch.empty(0, dtype=torch.int64)
-        self._poses: list[Tensor] = []
-        self._pose_stack: Tensor | None = None
-        self.frame_index: list[int] = []
-        """Input frame index of each keyframe id."""
+        self._pose_stack: tuple[tuple[int, int], Tensor] | None = None
 
     def __len__(self) -> int:
-        """Number of keyframes."""
-        return len(self._poses)
+        """Number of keyframes whose rays the database holds."""
+        return self._count
+
+    @property
+    def frame_index(self) -> list[int]:
+        """Input frame index of each keyframe id held."""
+        return self.store.frame_indices()[: self._count]
 
     def _reserve(self, n: int) -> None:
         if n <= self._dirs.shape[0]:
@@ -94,37 +101,32 @@ class KeyframeDatabase:
 
         self._dirs, self._depth, self._rgb, self._kf = map(grow, (self._dirs, self._depth, self._rgb, self._kf))
 
-    def add(self, depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, pose: np.ndarray,
-            frame_index: int = -1) -> int:
-        """Keep ``fraction`` of the frame's valid pixels as rays; returns the new keyframe id."""
+    def add(self, depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, kf: int) -> None:
+        """Keep ``fraction`` of the valid pixels of keyframe ``kf`` (the next of the store's) as rays."""
+        if kf != self._count:
+            raise ValueError(f"keyframe {kf} added after {self._count} keyframes")
         pixels = select_pixels(depth, self.fraction, self.rng)
         dirs, d, c = frame_rays(depth, rgb, intr, pixels)
-        kf = len(self._poses)
         n = len(pixels)
         self._reserve(self.size + n)
         sl = slice(self.size, self.size + n)
         self._dirs[sl], self._depth[sl], self._rgb[sl] = dirs, d, c
         self._kf[sl] = kf
         self.size += n
-        self._poses.append(torch.as_tensor(np.asarray(pose), dtype=torch.float64))
-        self._pose_stack = None
-        self.frame_index.append(int(frame_index))
-        return kf
+        self._count += 1
 
     def pose(self, kf: int) -> np.ndarray:
         """Camera-to-world pose [4, 4] float64 of keyframe ``kf``."""
-        return self._poses[kf].numpy().copy()
-
-    def set_pose(self, kf: int, pose: np.ndarray) -> None:
-        """Move keyframe ``kf`` (bundle adjustment); its rays follow."""
-        self._poses[kf] = torch.as_tensor(np.asarray(pose), dtype=torch.float64)
-        self._pose_stack = None
+        return self.store.pose(kf)
 
     def poses(self) -> Tensor:
-        """[K, 4, 4] float32 poses of every keyframe."""
-        if self._pose_stack is None:
-            self._pose_stack = torch.stack(self._poses).float() if self._poses else torch.empty(0, 4, 4)
-        return self._pose_stack
+        """[K, 4, 4] float32 poses of every keyframe held."""
+        key = (self.store.version, self._count)
+        if self._pose_stack is None or self._pose_stack[0] != key:
+            stack = (torch.as_tensor(np.stack([self.store.keyframes[k].pose for k in range(self._count)])).float()
+                     if self._count else torch.empty(0, 4, 4))
+            self._pose_stack = (key, stack)
+        return self._pose_stack[1]
 
     def rays_of(self, kf: int) -> tuple[Tensor, Tensor, Tensor]:
         """Camera-frame directions, depths and colours of keyframe ``kf``."""

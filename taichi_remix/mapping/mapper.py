@@ -105,13 +105,3 @@ class Mapper(OptimiserState):
 
     def _new_optimizer(self) -> torch.optim.Adam:
         return torch.optim.Adam(self.field.network.parameters(), lr=self.cfg.lr, betas=tuple(self.cfg.betas))
-
-    def state_dict(self) -> dict:
-        return {"network": self.field.network.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "steps": self.steps, "generator": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.field.network.load_state_dict(state["network"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.steps = int(state["steps"])
-        self.generator.set_state(state["generator"])

@@ -1,31 +1,27 @@
 """The backend schedule of a run: keyframes in, mapping then bundle adjustment, corrections out.
 
-Every ``mapping.keyframe_every``-th fused frame enters the keyframe database. The first keyframe
+Every keyframe (a frame the frontend fused and the pose store made one) enters the keyframe database. The first keyframe
 creates the mixed field and gets ``mapping.warmup_iterations`` mapping steps; afterwards every frame
 whose index is a multiple of ``mapping.map_every`` gets ``mapping.iterations`` mapping steps, then
 ``ba.iterations`` BA steps. After BA the corrected keyframe poses go back into the database (the
-mapper's next rays use them) and, with ``ba.refuse``, the coarse grid re-fuses every keyframe BA moved
+mapper's next rays use them) and, with ``ba.reintegrate``, the coarse grid re-integrates every keyframe BA moved
 by more than :data:`REFUSE_MOTION`.
 
-Poses: the frontend (tracker) pose of a frame stays as tracked. A keyframe enters the database at its
-frontend pose carried by the latest keyframe's correction (:attr:`OnlineMap.correction`), so that it
-joins the corrected map, not the drifted one; a non-keyframe keeps its pose relative to its keyframe
-(:meth:`OnlineMap.refined`).
+Poses are the run's :class:`~taichi_remix.pose_store.PoseStore`'s: the frontend adds each keyframe there
+(at its tracked pose carried by the latest correction) before handing it over; BA writes its corrected
+poses back there, and the correction of the latest keyframe it adjusted carries the frames tracked next.
 """
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..backend import TAICHI_LOCK
 from ..config import Config
 from ..geometry import invert, so3_log
-from ..io.atomic import atomic_path
+from ..pose_store import PoseStore
 from ..profiling import section
 from ..volume.coarse import CoarseGrid
 from .ba import BundleAdjuster
@@ -34,7 +30,7 @@ from .keyframes import KeyframeDatabase
 from .mapper import Mapper
 
 REFUSE_MOTION = 1e-3
-"""Metres (of translation, or of rotation at 1 m) a keyframe must move to be re-fused."""
+"""Metres (of translation, or of rotation at 1 m) a keyframe must move to be re-integrated."""
 
 CSV_TERMS = ("total", "rgb", "depth", "sdf", "fs", "smooth")
 
@@ -63,26 +59,25 @@ class OnlineMap:
     Args:
         cfg: the run's config.
         coarse: the run's coarse grid (it must hold a keyframe before that keyframe arrives here).
+        poses: the run's keyframes and poses (a keyframe is added there before it arrives here).
         network_only: ablation: the network without the coarse base.
         threads: torch threads of mapping and BA steps (None: unchanged).
     """
 
-    def __init__(self, cfg: Config, coarse: CoarseGrid, network_only: bool = False, threads: int | None = None):
+    def __init__(self, cfg: Config, coarse: CoarseGrid, poses: PoseStore, network_only: bool = False,
+                 threads: int | None = None):
         self.cfg = cfg
         self.coarse = coarse
+        self.poses = poses
         self.network_only = network_only
         self.threads = threads
-        self.keyframes = KeyframeDatabase(cfg.mapping.keyframe_pixel_fraction, cfg.system.seed)
-        self.frontend: list[np.ndarray] = []
-        """Frontend pose of each keyframe."""
+        self.keyframes = KeyframeDatabase(poses, cfg.mapping.keyframe_pixel_fraction, cfg.system.seed)
         self.field: MixedField | None = None
         self.mapper: Mapper | None = None
         self.ba: BundleAdjuster | None = None
-        self.correction = np.eye(4)
-        """Corrected @ inverse(frontend) pose of the latest keyframe (carries new frames into the map)."""
         self.history: list[tuple[str, float, dict[str, float]]] = []
         """(``map`` or ``ba``, milliseconds, loss terms) of every step."""
-        self.refused = 0
+        self.reintegrated = 0
         self.final_steps_done = 0
         """Steps of the final pass run (fewer than ``mapping.final_iterations`` when it was stopped)."""
         self.busy_s = 0.0
@@ -93,20 +88,20 @@ class OnlineMap:
         """Set while the frontend waits for this backend: the next steps use every torch thread instead of
         ``threads`` (on 2 cores a warm-up at 1 thread left the other core idle for minutes)."""
 
-    def on_frame(self, frame, frontend_pose: np.ndarray, map_pose: np.ndarray) -> dict[str, float] | None:
-        """Take in a fused frame: its frontend pose, and ``map_pose`` (the pose it was fused into the
-        coarse grid at: ``correction @ frontend_pose``). Returns the last step's losses when steps ran."""
+    def on_frame(self, frame, map_pose: np.ndarray, keyframe: int | None = None) -> dict[str, float] | None:
+        """Take in a fused frame at ``map_pose`` (its tracked pose carried by the correction it was fused
+        with; a keyframe's corrected pose), and, when it is one, the id of its keyframe in the pose store.
+        Returns the last step's losses when steps ran."""
         t0 = time.perf_counter()
         try:
-            return self._on_frame(frame, frontend_pose, map_pose)
+            return self._on_frame(frame, map_pose, keyframe)
         finally:
             self.busy_s += time.perf_counter() - t0
 
-    def _on_frame(self, frame, frontend_pose, map_pose):
+    def _on_frame(self, frame, map_pose, keyframe):
         m = self.cfg.mapping
-        if self.cfg.mapping.is_keyframe(frame.index):
-            self.keyframes.add(frame.depth, frame.rgb, frame.intrinsics, map_pose, frame.index)
-            self.frontend.append(np.array(frontend_pose, dtype=np.float64))
+        if keyframe is not None:
+            self.keyframes.add(frame.depth, frame.rgb, frame.intrinsics, keyframe)
         if self.mapper is None:
             if not len(self.keyframes):
                 return None
@@ -180,32 +175,15 @@ class OnlineMap:
         return last
 
     def apply_corrections(self) -> None:
-        """Write BA's poses into the database (and re-fuse the keyframes that moved into the coarse grid)."""
-        poses = self.ba.corrected_poses()
-        for kf, pose in enumerate(poses):
-            if motion(self.keyframes.pose(kf), pose) <= REFUSE_MOTION:
-                continue
-            self.keyframes.set_pose(kf, pose)
-            if self.cfg.ba.refuse and not self.network_only:
-                with section("re-fusion"), TAICHI_LOCK:
-                    self.coarse.refuse(self.keyframes.frame_index[kf], pose)
-                self.refused += 1
-        last = len(self.keyframes) - 1
-        self.correction = self.keyframes.pose(last) @ invert(self.frontend[last])
-
-    def refined(self, frame_indices: np.ndarray, frontend: np.ndarray) -> np.ndarray:
-        """Final poses [N, 4, 4] of frames with frontend poses [N, 4, 4]: each is kept relative to the
-        latest keyframe at or before it, at that keyframe's corrected pose (frames before the first
-        keyframe keep their frontend pose)."""
-        kf_frames = np.array(self.keyframes.frame_index, dtype=np.int64)
-        out = np.array(frontend, dtype=np.float64, copy=True)
-        if not len(kf_frames):
-            return out
-        slot = np.searchsorted(kf_frames, np.asarray(frame_indices), side="right") - 1
-        for i, k in enumerate(slot):
-            if k >= 0:
-                out[i] = self.keyframes.pose(k) @ invert(self.frontend[k]) @ frontend[i]
-        return out
+        """Write BA's poses into the pose store (and re-integrate the keyframes that moved in the coarse grid)."""
+        moved = {kf: pose for kf, pose in enumerate(self.ba.corrected_poses())
+                 if motion(self.poses.pose(kf), pose) > REFUSE_MOTION}
+        self.poses.correct(moved, len(self.keyframes))
+        if self.cfg.ba.reintegrate and not self.network_only:
+            for kf, pose in moved.items():
+                with section("re-integration"):
+                    self.coarse.reintegrate(self.poses.keyframes[kf].frame_index, pose)
+                self.reintegrated += 1
 
     def csv(self) -> str:
         """Every mapping, BA and final step as CSV: step, kind (map, ba, final), ms, then the loss terms."""
@@ -221,13 +199,3 @@ class OnlineMap:
 
     def steps(self, kind: str = "map") -> int:
         return sum(1 for h in self.history if h[0] == kind)
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """torch.save network, optimiser and pose-model state atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {"mapper": self.mapper.state_dict() if self.mapper else None,
-                 "ba": self.ba.state_dict() if self.ba else None}
-        with atomic_path(path) as tmp:
-            torch.save(state, tmp)
-        return path

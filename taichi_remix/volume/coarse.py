@@ -1,15 +1,19 @@
-"""The global coarse grid: a sparse TSDF + RGB volume at 10-25 cm that can re-fuse corrected frames.
+"""The global coarse grid: a sparse TSDF + RGB volume at 10-25 cm that can re-integrate corrected frames.
 
 Bundle adjustment moves keyframe poses after they were fused. The grid keeps a reduced copy of every
-frame it fused (depth and colour subsampled by ``keyframe_depth_downsample``) and their poses, so
-:meth:`CoarseGrid.refuse` can remove a frame at its old pose and fuse it again at the corrected one.
+frame it fused (depth and colour subsampled by ``keyframe_depth_downsample``) and the pose it sits at, so
+:meth:`CoarseGrid.reintegrate` can remove a frame at its old pose and integrate it again at the corrected one.
 Without a weight cap the running averages are sums, so removal is exact up to float rounding.
+
+The grid is the one volume both threads of a run use (the frontend fuses keyframes, the mapping thread
+queries it and re-integrates them), so its methods take :data:`~taichi_remix.backend.TAICHI_LOCK` themselves.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..backend import TAICHI_LOCK
 from ..config import CoarseGridConfig
 from ..geometry import Intrinsics
 from .sparse import SparseVolume
@@ -67,21 +71,23 @@ class CoarseGrid:
         self.frames: dict[int, _StoredFrame] = {}
 
     def integrate(self, key: int, depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, pose: np.ndarray) -> None:
-        """Fuse a frame (reduced) under ``key`` and keep it for :meth:`refuse`."""
+        """Fuse a frame (reduced) under ``key`` and keep it for :meth:`reintegrate`."""
         if key in self.frames:
             raise ValueError(f"frame {key} is already fused")
         d, c, sub = subsample(depth, rgb, intr, self.downsample)
         stored = _StoredFrame(d, c, sub, np.array(pose, dtype=np.float64),
                               depth_range(depth, self.downsample, d.shape))
-        self.volume.integrate(stored.depth, stored.rgb, stored.intrinsics, stored.pose)
+        with TAICHI_LOCK:
+            self.volume.integrate(stored.depth, stored.rgb, stored.intrinsics, stored.pose)
         self.frames[key] = stored
 
-    def refuse(self, key: int, pose: np.ndarray) -> None:
+    def reintegrate(self, key: int, pose: np.ndarray) -> None:
         """Move frame ``key`` to a corrected ``pose``: de-integrate at its old pose, integrate at the new."""
         stored = self.frames[key]
-        self.volume.integrate(stored.depth, stored.rgb, stored.intrinsics, stored.pose, sign=-1)
-        stored.pose = np.array(pose, dtype=np.float64)
-        self.volume.integrate(stored.depth, stored.rgb, stored.intrinsics, stored.pose)
+        with TAICHI_LOCK:
+            self.volume.integrate(stored.depth, stored.rgb, stored.intrinsics, stored.pose, sign=-1)
+            stored.pose = np.array(pose, dtype=np.float64)
+            self.volume.integrate(stored.depth, stored.rgb, stored.intrinsics, stored.pose)
 
     def stored_bytes(self) -> int:
         """Bytes held by the reduced frame copies."""
