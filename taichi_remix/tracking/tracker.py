@@ -10,9 +10,9 @@ better than the current pose, and see at least half as many points, form the adv
 When no particle improves, the search size halves (down to its floor), so the next template searches
 closer.
 
-Departures from the authors' code, each measured (tests/test_tracking_*.py, bench/track_study.py and
-the notes of issues 4 and 14): points a particle loses relative to the current pose count as fully
-truncated (otherwise pushing points behind the surface wins); Levenberg-Marquardt steps on the trilinear
+Departures from the authors' code, each measured (tests/test_tracking_*.py and bench/track_study.py):
+points a particle loses relative to the current pose count as fully truncated (otherwise pushing points
+behind the surface wins); Levenberg-Marquardt steps on the trilinear
 TSDF finish the search (:mod:`.refine`: nearest-voxel scores cannot resolve below half a voxel, and the
 search's last steps jitter with the depth noise); a frame whose start or result fits badly is searched
 again from its start against the coarse grid, whose 20 cm band still sees offsets beyond the fine
