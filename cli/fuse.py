@@ -185,45 +185,16 @@ def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, force:
 
 def _resumed_run(ctx: click.Context, path: Path, seq: Path | None) -> _Run:
     from taichi_remix.backend import init_backend
-    from taichi_remix.config_files import changed_keys
     from taichi_remix.errors import notice
-    from taichi_remix.slam import Reconstruction
 
     folder = RunFolder.open(path, write=True)
     try:
-        record = folder.record
         seq_path = seq or folder.sequence_path
         sequence = open_from_options(str(seq_path), **folder.sequence_options())
-        recorded = record["sequence"].get("fingerprint")
-        if recorded is not None and sequence.fingerprint() != recorded:
-            raise UserError(f"these are not the frames the run in {path} read (their names, timestamps or "
-                            f"count differ from its {RECORD}): resume it with its own sequence", path=seq_path)
-        cfg = folder.config()
+        folder.check_sequence(sequence, seq_path)  # before Taichi starts
         backend = init_backend(ctx.obj["arch"], ctx.obj["threads"])
-        checkpoint = folder.checkpoint
-        if not checkpoint.is_file():  # killed before its first checkpoint: the run starts over in place
-            notice(f"no checkpoint in {path} yet: starting its run over")
-            recon = Reconstruction(cfg, record.get("poses", "tracked"))
-            recon.owner = {"run_id": record.get("run_id")}
-        else:
-            try:
-                recon = Reconstruction.restore(checkpoint)
-            except UserError:
-                raise
-            except Exception as e:  # noqa: BLE001 - torch.load and unpickling raise many types for a damaged file
-                raise UserError(f"unreadable checkpoint ({type(e).__name__}: {e})", path=checkpoint) from None
-            if recon.owner.get("run_id") != record.get("run_id"):
-                raise UserError(f"this checkpoint belongs to another run than the {RECORD} beside it (run "
-                                f"{recon.owner.get('run_id')}, not {record.get('run_id')}): it cannot be "
-                                "resumed here", path=checkpoint)
-        if recon.next_frame > len(sequence):
-            raise UserError(f"the checkpoint is at frame {recon.next_frame} but the sequence has only "
-                            f"{len(sequence)} frames", path=seq_path)
-        changed = changed_keys(recon.cfg, cfg)
-        if changed:
-            raise UserError(f"differs from the config the run started with ({', '.join(changed)}); a run "
-                            "continues with its own config: undo the edit, or start a new run",
-                            path=path / RunFolder.CONFIG)
+        recon = folder.resumed(sequence, seq_path)
+        cfg = recon.cfg
         if seq is not None:
             folder.relocate_sequence(seq)  # eval finds the frames where they are now
     except BaseException:

@@ -26,6 +26,7 @@ from .io.atomic import write_text_atomic
 if TYPE_CHECKING:
     from .backend import Backend
     from .config import Config
+    from .io.frame import Sequence
     from .slam import Reconstruction
 
 RECORD = "run.json"
@@ -202,6 +203,48 @@ class RunFolder:
     def checkpoint(self) -> Path:
         """Where the run's whole state is checkpointed (:data:`CHECKPOINT`)."""
         return self.path / CHECKPOINT
+
+    # ----- resuming ---------------------------------------------------------------------------------------
+    def check_sequence(self, sequence: Sequence, sequence_path: Path) -> None:
+        """Refuse (one line) frames other than those the run read (names, timestamps or count differ)."""
+        recorded = self.record["sequence"].get("fingerprint")
+        if recorded is not None and sequence.fingerprint() != recorded:
+            raise UserError(f"these are not the frames the run in {self.path} read (their names, timestamps or "
+                            f"count differ from its {RECORD}): resume it with its own sequence", path=sequence_path)
+
+    def resumed(self, sequence: Sequence, sequence_path: Path) -> Reconstruction:
+        """The run's reconstruction at its last checkpoint (Taichi initialised), or started over when it was
+        stopped before its first one; refused (one line) when the checkpoint is unreadable or another run's,
+        is past the sequence's end, or ``config.yaml`` was edited since."""
+        from .config_files import changed_keys
+        from .errors import notice
+        from .slam import Reconstruction
+
+        cfg, record = self.config(), self.record
+        if not self.checkpoint.is_file():
+            notice(f"no checkpoint in {self.path} yet: starting its run over")
+            recon = Reconstruction(cfg, record.get("poses", "tracked"))
+            recon.owner = {"run_id": record.get("run_id")}
+            return recon
+        try:
+            recon = Reconstruction.restore(self.checkpoint)
+        except UserError:
+            raise
+        except Exception as e:  # noqa: BLE001 - torch.load and unpickling raise many types for a damaged file
+            raise UserError(f"unreadable checkpoint ({type(e).__name__}: {e})", path=self.checkpoint) from None
+        if recon.owner.get("run_id") != record.get("run_id"):
+            raise UserError(f"this checkpoint belongs to another run than the {RECORD} beside it (run "
+                            f"{recon.owner.get('run_id')}, not {record.get('run_id')}): it cannot be resumed here",
+                            path=self.checkpoint)
+        if recon.next_frame > len(sequence):
+            raise UserError(f"the checkpoint is at frame {recon.next_frame} but the sequence has only "
+                            f"{len(sequence)} frames", path=sequence_path)
+        changed = changed_keys(recon.cfg, cfg)
+        if changed:
+            raise UserError(f"differs from the config the run started with ({', '.join(changed)}); a run "
+                            "continues with its own config: undo the edit, or start a new run",
+                            path=self.path / self.CONFIG)
+        return recon
 
     # ----- outputs ----------------------------------------------------------------------------------------
     def save_progress(self, recon: Reconstruction) -> list[str]:
