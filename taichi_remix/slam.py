@@ -260,13 +260,18 @@ class Reconstruction:
         The file is read without running code it names (:func:`~taichi_remix.checkpoint_file.load_checkpoint`).
 
         Raises:
-            UserError: written by another version of taichi-remix, or naming code no checkpoint holds.
-            ValueError: not a taichi-remix checkpoint of this format.
+            UserError: written by another version of taichi-remix (or in another format), or naming code
+                no checkpoint holds.
+            ValueError: not a taichi-remix checkpoint.
         """
         with TAICHI_LOCK:
             state = load_checkpoint(path)
-        if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"not a taichi-remix checkpoint of version {CHECKPOINT_VERSION}")
+        if not isinstance(state, dict) or not isinstance(state.get("version"), int):
+            raise ValueError("not a taichi-remix checkpoint")
+        if state["version"] != CHECKPOINT_VERSION:
+            when = "an earlier" if state["version"] < CHECKPOINT_VERSION else "a later"
+            raise UserError(f"a checkpoint of {when} taichi-remix (format {state['version']}, this one reads "
+                            f"{CHECKPOINT_VERSION}): a run continues with the version that started it", path=path)
         if state.get("package") != __version__:
             raise UserError(f"written by taichi-remix {state.get('package')}, this is {__version__}: a run "
                             "continues with the version that started it", path=path)

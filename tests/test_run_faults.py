@@ -328,9 +328,14 @@ def test_resume_refuses_a_crafted_checkpoint_without_running_it(seq, tmp_path):
     result = invoke("--arch", "cpu", "fuse", "--resume", run, "--no-eval")
     assert_error(result.exit_code, result.stderr, str(checkpoint), "it would call io.open", alone=False)
     assert not marker.exists()
-    torch.save({"version": CHECKPOINT_VERSION - 1, "queue": collections.deque([1])}, checkpoint)  # format 4 held deques
+    torch.save({"version": 4, "queue": collections.deque([1])}, checkpoint)  # format 4 held deques
     result = invoke("--arch", "cpu", "fuse", "--resume", run, "--no-eval")
     assert_error(result.exit_code, result.stderr, str(checkpoint), "earlier taichi-remix", alone=False)
+    torch.save({"version": CHECKPOINT_VERSION - 1, "package": "0", "reconstruction": {}}, checkpoint)  # plain types
+    result = invoke("--arch", "cpu", "fuse", "--resume", run, "--no-eval")
+    assert_error(result.exit_code, result.stderr, str(checkpoint),
+                 f"earlier taichi-remix (format {CHECKPOINT_VERSION - 1}, this one reads {CHECKPOINT_VERSION})",
+                 alone=False)
 
 
 @pytest.mark.parametrize("options, words", [({"stride": "2"}, "'stride' must be a whole number >= 1, got '2'"),
