@@ -140,23 +140,12 @@ def fuse(ctx: click.Context, seq: Path | None, poses: str, out: Path | None, res
         run.folder.release()
 
 
-def default_preset(arch: str) -> str:
-    """The preset of a run that names neither --preset nor --config: lite on the CPU, full on a GPU.
-
-    On 2 CPU cores the README's 60-frame room took 173 s with full and 102 s with lite, with the same
-    mixed mesh (F1 0.899 against 0.898) and ATE (0.06 cm); full's extra mapping steps pay off where
-    they are cheap.
-    """
-    return "lite" if arch == "cpu" else "full"
-
-
 def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, force: bool, residual: str | None,
              ba: str | None, preset: str | None, config_file: str | None, overrides: tuple[str, ...],
              seq_options: dict[str, Any]) -> _Run:
     from taichi_remix.backend import init_backend
     from taichi_remix.config_checks import check_memory
-    from taichi_remix.config_files import dataset_config_for, load_config
-    from taichi_remix.slam import Reconstruction
+    from taichi_remix.config_files import dataset_config_for, default_preset, load_config
 
     sequence = open_from_options(str(seq), **seq_options)
     if poses == "gt" and not sequence.has_ground_truth:
@@ -171,12 +160,11 @@ def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, force:
         if preset is None and config_file is None:
             preset = default_preset(backend.arch)
             cfg = load_config(preset, config_name, [*overrides, *flags])
-        run_id = folder.write_record(seq, seq_options, sequence.fingerprint(), command="fuse", poses=poses,
-                                     preset=preset, config=config_name, overrides=[*overrides, *flags])
+        folder.write_record(seq, seq_options, sequence.fingerprint(), command="fuse", poses=poses, preset=preset,
+                            config=config_name, overrides=[*overrides, *flags])
         folder.write_config(cfg, header=f"taichi-remix fuse {seq} --poses {poses}\npreset {preset or 'default'}, "
                                         f"config {config_name or 'none'}, overrides {list(overrides)}")
-        recon = Reconstruction(cfg, poses)
-        recon.owner = {"run_id": run_id}
+        recon = folder.new_reconstruction(cfg, poses)
     except BaseException:
         folder.release()
         raise

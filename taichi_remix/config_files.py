@@ -187,6 +187,16 @@ def _is_preset(path: Path) -> bool:
     return path.parent.resolve() == CONFIG_DIR.resolve() and path.stem in PRESETS
 
 
+def default_preset(arch: str) -> str:
+    """The preset of a run that names neither --preset nor --config: lite on the CPU, full on a GPU.
+
+    On 2 CPU cores the README's 60-frame room took 173 s with full and 102 s with lite, with the same
+    mixed mesh (F1 0.899 against 0.898) and ATE (0.06 cm); full's extra mapping steps pay off where
+    they are cheap.
+    """
+    return "lite" if arch == "cpu" else "full"
+
+
 def load_config(preset: str | None = None, config: str | Path | None = None,
                 overrides: typing.Sequence[str] = ()) -> Config:
     """Resolve a run's configuration.

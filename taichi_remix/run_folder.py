@@ -204,6 +204,16 @@ class RunFolder:
         """Where the run's whole state is checkpointed (:data:`CHECKPOINT`)."""
         return self.path / CHECKPOINT
 
+    # ----- the reconstruction -----------------------------------------------------------------------------
+    def new_reconstruction(self, cfg: Config, poses: str = "tracked") -> Reconstruction:
+        """A new reconstruction of the recorded run (Taichi initialised; ``run.json`` written), owned by it:
+        its checkpoints carry the run id, so a resume knows them for this run's."""
+        from .slam import Reconstruction
+
+        recon = Reconstruction(cfg, poses)
+        recon.owner = {"run_id": self.record.get("run_id")}
+        return recon
+
     # ----- resuming ---------------------------------------------------------------------------------------
     def check_sequence(self, sequence: Sequence, sequence_path: Path) -> None:
         """Refuse (one line) frames other than those the run read (names, timestamps or count differ)."""
@@ -223,9 +233,7 @@ class RunFolder:
         cfg, record = self.config(), self.record
         if not self.checkpoint.is_file():
             notice(f"no checkpoint in {self.path} yet: starting its run over")
-            recon = Reconstruction(cfg, record.get("poses", "tracked"))
-            recon.owner = {"run_id": record.get("run_id")}
-            return recon
+            return self.new_reconstruction(cfg, record.get("poses", "tracked"))
         try:
             recon = Reconstruction.restore(self.checkpoint)
         except UserError:
