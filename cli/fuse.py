@@ -291,14 +291,16 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
 
 
 def _readable_frames(sequence: Sequence, first: int, limit: int) -> Iterator[Frame]:
-    """The frames from ``first`` on; one whose images cannot be read is replaced by a blank frame (a frame
-    without depth) with a warning, and more than ``limit`` of them in a row raise the reader's error."""
+    """The frames from ``first`` on, read ahead in a thread; one whose images cannot be read is replaced by a
+    blank frame (a frame without depth) with a warning, and more than ``limit`` of them in a row raise the
+    reader's error."""
     from taichi_remix.errors import UnreadableFrame, warn
+    from taichi_remix.io.read_ahead import read_ahead
 
     in_a_row = 0
-    for i in range(first, len(sequence)):
+    for i, frame_at in enumerate(read_ahead(sequence.__getitem__, range(first, len(sequence))), start=first):
         try:
-            frame = sequence[i]
+            frame = frame_at()
             in_a_row = 0
         except UnreadableFrame as e:
             in_a_row += 1

@@ -48,7 +48,8 @@ from .checkpoint_file import load_checkpoint
 from .config import Config
 from .errors import UserError
 from .io.atomic import atomic_path
-from .io.frame import Frame
+from .io.frame import Frame, Sequence
+from .io.read_ahead import read_ahead
 from .pipeline import ExplicitPipeline, TrackedFrame
 from .pose_source import PoseSource
 from .pose_store import PoseStore
@@ -141,8 +142,8 @@ class Reconstruction:
     def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None,
             checkpoint: str | os.PathLike | None = None, should_stop: Callable[[], bool] | None = None,
             on_mapping: Callable[[Activity | None], None] | None = None) -> RunResult:
-        """Process every frame (a :class:`~taichi_remix.io.frame.Sequence` or any iterable of frames;
-        calling ``progress`` after each), then :meth:`finish`.
+        """Process every frame (a :class:`~taichi_remix.io.frame.Sequence`, whose frames a thread reads a few
+        ahead, or any iterable of frames; calling ``progress`` after each), then :meth:`finish`.
 
         Args:
             checkpoint: write :meth:`checkpoint` there every ``system.checkpoint_every`` keyframes
@@ -163,6 +164,8 @@ class Reconstruction:
         seconds = self.cfg.system.checkpoint_seconds if checkpoint else 0.0
         last = time.perf_counter()
         self.on_mapping = on_mapping
+        if isinstance(frames, Sequence):  # its frames are decoded in a thread, a few ahead
+            frames = (frame_at() for frame_at in read_ahead(frames.__getitem__, range(len(frames))))
         try:
             for frame in frames:
                 report = self.process(frame)
