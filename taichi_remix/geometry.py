@@ -8,6 +8,7 @@ the tracker's particle rows use. Every function accepts a leading batch shape.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,10 +67,14 @@ class Intrinsics:
                           round(self.height * factor))
 
 
+@functools.lru_cache(maxsize=8)
 def pixel_rays(intr: Intrinsics) -> np.ndarray:
-    """Camera-frame ray directions with z = 1 for every pixel: [H, W, 3] float64."""
+    """Camera-frame ray directions with z = 1 for every pixel: [H, W, 3] float64, read-only (one array per
+    intrinsics, kept: the tracker asks for it every frame, and building it took 5 ms a 640x480 frame)."""
     u, v = np.meshgrid(np.arange(intr.width, dtype=np.float64), np.arange(intr.height, dtype=np.float64))
-    return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], axis=-1)
+    rays = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], axis=-1)
+    rays.flags.writeable = False
+    return rays
 
 
 def backproject(depth: np.ndarray, intr: Intrinsics, pose: np.ndarray | None = None) -> np.ndarray:
