@@ -28,12 +28,16 @@ def test_reads_stay_a_bounded_number_ahead_and_closing_stops_the_thread():
         started.append(i)
         return i
 
+    def readers() -> int:
+        return sum(t.name == "taichi-remix-reader" for t in threading.enumerate())
+
+    before = readers()
     frames = read_ahead(read, range(1000), ahead=2)
     assert next(frames)() == 0
     time.sleep(0.3)  # the reader runs ahead as far as it may: the one handed out, two queued, one waiting
     assert len(started) <= 4
     frames.close()
-    assert not any(t.name == "taichi-remix-reader" for t in threading.enumerate())
+    assert readers() <= before  # its thread has ended
     assert len(started) <= 5
 
 
