@@ -174,7 +174,8 @@ class MappingConfig:
     """Online training of the residual from the keyframe database."""
 
     keyframe_every: int = 5
-    """Every K-th frame (by index) becomes a keyframe when it is fused (:class:`~taichi_remix.pose_store.PoseStore`)."""
+    """Every K-th frame (by index) becomes a keyframe when it is fused
+    (:class:`~taichi_remix.pose_store.PoseStore`)."""
     keyframe_pixel_fraction: float = 0.05
     """Fraction of a keyframe's valid-depth pixels kept in the database."""
     map_every: int = 5

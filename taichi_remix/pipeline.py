@@ -57,8 +57,8 @@ class ExplicitPipeline:
     fusion: KnownPoseFusion
     tracker: Tracker
     pose_store: PoseStore
-    """The run's keyframes: a fused frame the store makes one is fused into the coarse grid at its corrected
-    pose (the fine and moving volumes keep the tracked pose)."""
+    """The run's keyframes: a fused frame the store makes one is fused into the coarse grid at its
+    corrected pose (the fine and moving volumes keep the tracked pose)."""
     moving: MovingVolume | None = None
     frames: list[TrackedFrame] = field(default_factory=list)
     pose_source: PoseSource = field(default_factory=PoseSource)
@@ -97,10 +97,13 @@ class ExplicitPipeline:
         return good[0]
 
     def _fuse(self, frame: Frame, tracked: TrackedFrame) -> None:
-        """Fuse a placed or well-tracked frame (a keyframe also into the coarse grid, joining the pose store)."""
+        """Fuse a placed or well-tracked frame (a keyframe, which joins the pose store, also into the coarse
+        grid at its corrected pose)."""
+        keyframe_pose = None
         if self.pose_store.is_keyframe(frame.index):
             tracked.keyframe = self.pose_store.add(frame.index, tracked.pose)
-        self.fusion.add(frame, tracked.pose, None if tracked.keyframe is None else self.pose_store.pose(tracked.keyframe))
+            keyframe_pose = self.pose_store.pose(tracked.keyframe)
+        self.fusion.add(frame, tracked.pose, keyframe_pose)
 
     def in_range(self, frame: Frame) -> Frame:
         """``frame`` without the depth readings outside the sensor's range, counted in :attr:`out_of_range`

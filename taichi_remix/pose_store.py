@@ -87,7 +87,8 @@ class PoseStore:
         out = np.array(tracked, dtype=np.float64, copy=True)
         if not self.keyframes:
             return out
-        slot = np.searchsorted(np.array(self.frame_indices(), np.int64), np.asarray(frame_indices), side="right") - 1
+        starts = np.array(self.frame_indices(), np.int64)
+        slot = np.searchsorted(starts, np.asarray(frame_indices), side="right") - 1
         for i, k in enumerate(slot):
             if k >= 0:
                 kf = self.keyframes[k]

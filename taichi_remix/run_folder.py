@@ -219,8 +219,9 @@ class RunFolder:
         """Refuse (one line) frames other than those the run read (names, timestamps or count differ)."""
         recorded = self.record["sequence"].get("fingerprint")
         if recorded is not None and sequence.fingerprint() != recorded:
-            raise UserError(f"these are not the frames the run in {self.path} read (their names, timestamps or "
-                            f"count differ from its {RECORD}): resume it with its own sequence", path=sequence_path)
+            raise UserError(f"these are not the frames the run in {self.path} read (their names, timestamps "
+                            f"or count differ from its {RECORD}): resume it with its own sequence",
+                            path=sequence_path)
 
     def resumed(self, sequence: Sequence, sequence_path: Path) -> Reconstruction:
         """The run's reconstruction at its last checkpoint (Taichi initialised), or started over when it was
@@ -239,11 +240,12 @@ class RunFolder:
         except UserError:
             raise
         except Exception as e:  # noqa: BLE001 - torch.load and unpickling raise many types for a damaged file
-            raise UserError(f"unreadable checkpoint ({type(e).__name__}: {e})", path=self.checkpoint) from None
+            raise UserError(f"unreadable checkpoint ({type(e).__name__}: {e})",
+                            path=self.checkpoint) from None
         if recon.owner.get("run_id") != record.get("run_id"):
             raise UserError(f"this checkpoint belongs to another run than the {RECORD} beside it (run "
-                            f"{recon.owner.get('run_id')}, not {record.get('run_id')}): it cannot be resumed here",
-                            path=self.checkpoint)
+                            f"{recon.owner.get('run_id')}, not {record.get('run_id')}): it cannot be "
+                            "resumed here", path=self.checkpoint)
         if recon.next_frame > len(sequence):
             raise UserError(f"the checkpoint is at frame {recon.next_frame} but the sequence has only "
                             f"{len(sequence)} frames", path=sequence_path)

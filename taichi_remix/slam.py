@@ -273,8 +273,9 @@ class Reconstruction:
             raise ValueError("not a taichi-remix checkpoint")
         if state["version"] != CHECKPOINT_VERSION:
             when = "an earlier" if state["version"] < CHECKPOINT_VERSION else "a later"
-            raise UserError(f"a checkpoint of {when} taichi-remix (format {state['version']}, this one reads "
-                            f"{CHECKPOINT_VERSION}): a run continues with the version that started it", path=path)
+            raise UserError(f"a checkpoint of {when} taichi-remix (format {state['version']}, this one "
+                            f"reads {CHECKPOINT_VERSION}): a run continues with the version that started it",
+                            path=path)
         if state.get("package") != __version__:
             raise UserError(f"written by taichi-remix {state.get('package')}, this is {__version__}: a run "
                             "continues with the version that started it", path=path)

@@ -1,8 +1,9 @@
 """The keyframe database: a few percent of every keyframe's pixels, kept as rays.
 
 Rays are stored in the camera frame (direction with unit z, so a sample's distance along the ray is its
-depth) with their observed depth and colour; the poses are the run's :class:`~taichi_remix.pose_store.PoseStore`'s,
-so that bundle adjustment moves a keyframe without touching its rays. Storage grows by amortised doubling: the
+depth) with their observed depth and colour; the poses are those of the run's
+:class:`~taichi_remix.pose_store.PoseStore`, so that bundle adjustment moves a keyframe without touching
+its rays. Storage grows by amortised doubling: the
 sequence length need not be known in advance (one of the authors' code's limits).
 """
 
@@ -123,8 +124,8 @@ class KeyframeDatabase:
         """[K, 4, 4] float32 poses of every keyframe held."""
         key = (self.store.version, self._count)
         if self._pose_stack is None or self._pose_stack[0] != key:
-            stack = (torch.as_tensor(np.stack([self.store.keyframes[k].pose for k in range(self._count)])).float()
-                     if self._count else torch.empty(0, 4, 4))
+            poses = [self.store.keyframes[k].pose for k in range(self._count)]
+            stack = torch.as_tensor(np.stack(poses)).float() if poses else torch.empty(0, 4, 4)
             self._pose_stack = (key, stack)
         return self._pose_stack[1]
 

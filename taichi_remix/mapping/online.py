@@ -1,11 +1,11 @@
-"""The backend schedule of a run: keyframes in, mapping then bundle adjustment, corrections out.
+"""The mapping schedule of a run: keyframes in, mapping then bundle adjustment, corrections out.
 
-Every keyframe (a frame the frontend fused and the pose store made one) enters the keyframe database. The first keyframe
-creates the mixed field and gets ``mapping.warmup_iterations`` mapping steps; afterwards every frame
-whose index is a multiple of ``mapping.map_every`` gets ``mapping.iterations`` mapping steps, then
-``ba.iterations`` BA steps. After BA the corrected keyframe poses go back into the database (the
-mapper's next rays use them) and, with ``ba.reintegrate``, the coarse grid re-integrates every keyframe BA moved
-by more than :data:`REFUSE_MOTION`.
+Every keyframe (a frame the frontend fused and the pose store made one) enters the keyframe database.
+The first keyframe creates the mixed field and gets ``mapping.warmup_iterations`` mapping steps;
+afterwards every frame whose index is a multiple of ``mapping.map_every`` gets ``mapping.iterations``
+mapping steps, then ``ba.iterations`` BA steps. After BA the corrected keyframe poses go back into the
+pose store (the mapper's next rays use them) and, with ``ba.reintegrate``, the coarse grid
+re-integrates every keyframe BA moved by more than :data:`REFUSE_MOTION`.
 
 Poses are the run's :class:`~taichi_remix.pose_store.PoseStore`'s: the frontend adds each keyframe there
 (at its tracked pose carried by the latest correction) before handing it over; BA writes its corrected
@@ -175,7 +175,8 @@ class OnlineMap:
         return last
 
     def apply_corrections(self) -> None:
-        """Write BA's poses into the pose store (and re-integrate the keyframes that moved in the coarse grid)."""
+        """Write BA's poses into the pose store (and re-integrate the keyframes that moved in the coarse
+        grid)."""
         moved = {kf: pose for kf, pose in enumerate(self.ba.corrected_poses())
                  if motion(self.poses.pose(kf), pose) > REFUSE_MOTION}
         self.poses.correct(moved, len(self.keyframes))

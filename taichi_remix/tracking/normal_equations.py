@@ -115,8 +115,8 @@ def _term(row: np.ndarray, cost: int, counted: int, usable: int | None, system: 
     H = np.zeros((6, 6))
     for k, (a, b) in enumerate(TRIANGLE):
         H[a, b] = H[b, a] = row[system + k]
-    return TermSums(float(row[cost]), float(row[counted]), int(round(row[usable])) if usable is not None else 0, H,
-                    row[system + ENTRIES: system + SYSTEM].copy())
+    points = int(round(row[usable])) if usable is not None else 0
+    return TermSums(float(row[cost]), float(row[counted]), points, H, row[system + ENTRIES: system + SYSTEM].copy())
 
 
 _NONE = np.zeros((1, 1, 3), np.float32), np.zeros((1, 1), np.float32), np.eye(4), np.zeros(1)
@@ -142,8 +142,8 @@ def refinement_sums(volume: SparseVolume, points: np.ndarray, w2: np.ndarray, po
         k, band = (intr.fx, intr.fy, intr.cx, intr.cy), reference.occlusion_band
     if len(points):
         _sums(volume, reference is not None, points, np.ascontiguousarray(w2, np.float64),
-              np.ascontiguousarray(pose, np.float64), float(huber), channels, depth, ref_pose, grey, *map(float, k),
-              float(band), float(sigma), float(grey_huber), out)
+              np.ascontiguousarray(pose, np.float64), float(huber), channels, depth, ref_pose, grey,
+              *map(float, k), float(band), float(sigma), float(grey_huber), out)
     row = out.sum(axis=0)
     tsdf = _term(row, T_COST, T_KEPT, T_USABLE, T_SYSTEM)
     return tsdf, (_term(row, P_COST, P_SEEN, None, P_SYSTEM) if reference is not None else None)

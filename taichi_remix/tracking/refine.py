@@ -59,8 +59,10 @@ class _Terms:
     def __init__(self, volume: SparseVolume, points: np.ndarray, pose: np.ndarray, huber: float, lost_cost: float,
                  w2: np.ndarray, photometric: Photometric | None, reference: tuple[float, int] | None = None):
         pm = photometric
-        tsdf, grey = refinement_sums(volume, points, w2, pose, huber, pm.reference if pm else None,
-                                     pm.values if pm else None, pm.sigma if pm else 1.0, pm.huber if pm else 1.0)
+        if pm is None:
+            tsdf, grey = refinement_sums(volume, points, w2, pose, huber)
+        else:
+            tsdf, grey = refinement_sums(volume, points, w2, pose, huber, pm.reference, pm.values, pm.sigma, pm.huber)
         kept = tsdf.counted
         self.reference = (kept, int(grey.counted) if grey else 0) if reference is None else reference
         lost = lost_cost * max(self.reference[0] - kept, 0.0)

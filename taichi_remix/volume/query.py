@@ -196,8 +196,9 @@ def query_with_gradients(vol: SparseVolume, points: torch.Tensor, partial: bool 
     jac = torch.empty(n if vol.with_color and gradients else 1, 3, 3, **opts)
     valid = torch.empty(n, dtype=torch.int32, device=points.device)
     if n:
+        kernel = _query_kernel(_REAL[points.dtype], bool(partial), bool(gradients))
         with TAICHI_LOCK:  # the mapping thread queries the coarse grid beside the tracking thread
-            _query_kernel(_REAL[points.dtype], bool(partial), bool(gradients))(vol, points, tsdf, grad, rgb, jac, valid)
+            kernel(vol, points, tsdf, grad, rgb, jac, valid)
     if not vol.with_color:
         rgb = jac = None
     if not gradients:
