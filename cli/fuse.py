@@ -146,10 +146,10 @@ def _new_run(ctx: click.Context, seq: Path, poses: str, out: Path | None, force:
     from taichi_remix.backend import init_backend
     from taichi_remix.config_checks import check_memory
     from taichi_remix.config_files import dataset_config_for, default_preset, load_config
+    from taichi_remix.pose_source import PoseSource
 
     sequence = open_from_options(str(seq), **seq_options)
-    if poses == "gt" and not sequence.has_ground_truth:
-        raise UserError("--poses gt needs ground-truth poses, and this sequence has none", path=seq)
+    PoseSource.of(poses).check(sequence)
     config_name = config_file or dataset_config_for(sequence.layout, sequence.path)
     flags = ([f"residual.enabled={residual == 'on'}"] if residual else []) + ([f"ba.mode={ba}"] if ba else [])
     cfg = load_config(preset, config_name, [*overrides, *flags])  # mistakes fail before Taichi starts

@@ -10,7 +10,7 @@ import numpy as np
 from .errors import UserError
 
 if TYPE_CHECKING:
-    from .io.frame import Frame
+    from .io.frame import Frame, Sequence
 
 PoseKind = Literal["tracked", "gt", "given"]
 
@@ -52,6 +52,15 @@ class PoseSource:
     def tracks(self) -> bool:
         """Whether the run tracks its frames (else it fuses them at known poses)."""
         return self.kind == "tracked"
+
+    def check(self, sequence: Sequence) -> None:
+        """Refuse (one line) a sequence this source can give no pose for: ``gt`` on frames without ground
+        truth, given poses that hold no finite pose for any of its frames."""
+        if self.kind == "gt" and not sequence.has_ground_truth:
+            raise UserError("--poses gt needs ground-truth poses, and this sequence has none", path=sequence.path)
+        if self.kind == "given" and not np.isfinite(self.poses[:len(sequence)]).all(axis=(1, 2)).any():
+            raise UserError(f"the given poses ({len(self.poses)}) hold no finite pose for any of the sequence's "
+                            f"{len(sequence)} frames", path=sequence.path)
 
     def pose_of(self, frame: Frame) -> np.ndarray | None:
         """The known pose of ``frame`` (None: it has none; always None when tracking)."""

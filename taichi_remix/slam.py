@@ -165,6 +165,7 @@ class Reconstruction:
         last = time.perf_counter()
         self.on_mapping = on_mapping
         if isinstance(frames, Sequence):  # its frames are decoded in a thread, a few ahead
+            self.pose_source.check(frames)
             frames = (frame_at() for frame_at in read_ahead(frames.__getitem__, range(len(frames))))
         try:
             for frame in frames:

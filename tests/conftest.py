@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytest_plugins = ["module_processes", "pytester"]  # each test module in a process of its own
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -32,7 +34,7 @@ def taichi_backend():
 
 @pytest.fixture(scope="session")
 def taichi_release_backend():
-    """Taichi without debug checks, for long end-to-end runs in their own (forked) process: debug mode
+    """Taichi without debug checks, for long end-to-end runs: debug mode
     makes kernels several times slower, and the unit tests already run every kernel with bounds checks."""
     from taichi_remix.backend import init_backend
 

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,7 +34,6 @@ def test_importing_the_package_loads_neither_taichi_nor_torch():
         tr.track  # noqa: B018
 
 
-@pytest.mark.forked
 def test_a_tracked_run_returns_its_trajectory_health_timings_and_meshes(seq_path, taichi_release_backend):
     seq = tr.open_sequence(seq_path)
     result = tr.Reconstruction(small_config()).run(seq)
@@ -51,7 +51,6 @@ def test_a_tracked_run_returns_its_trajectory_health_timings_and_meshes(seq_path
 
 
 @pytest.mark.slow
-@pytest.mark.forked
 def test_fifty_reconstructions_are_created_and_freed_in_one_process(seq_path, taichi_release_backend):
     """Taichi cannot free sparse fields: a process died on its fourth reconstruction until a collected
     volume's fields went to the next volume of the same layout (taichi_remix/volume/storage.py)."""
@@ -73,7 +72,6 @@ def test_fifty_reconstructions_are_created_and_freed_in_one_process(seq_path, ta
     np.testing.assert_allclose(poses[-1], poses[0], atol=1e-6)  # reused fields start clear: the same run
 
 
-@pytest.mark.forked
 def test_given_poses_are_fused_at_and_a_frame_without_one_is_not(seq_path, taichi_release_backend):
     seq = tr.open_sequence(seq_path)
     given = np.array([r.gt_pose for r in seq.records])
@@ -95,3 +93,18 @@ def test_a_bad_pose_source_is_a_one_line_error(value, words):
     assert words in str(err.value)
     with pytest.raises(UserError, match="given poses need the poses"):
         tr.PoseSource("given")
+
+
+def test_a_pose_source_the_sequence_cannot_serve_is_refused_before_any_frame(seq_path, tmp_path):
+    import shutil
+
+    bare = Path(shutil.copytree(seq_path, tmp_path / "bare"))
+    (bare / "groundtruth.txt").unlink()
+    with pytest.raises(UserError, match="--poses gt needs ground-truth poses") as err:
+        tr.PoseSource.of("gt").check(tr.open_sequence(bare))
+    assert str(err.value).startswith(str(bare))
+    seq = tr.open_sequence(seq_path)
+    tr.PoseSource.of("gt").check(seq)
+    tr.PoseSource.of(np.stack([np.eye(4)] * 2 + [np.full((4, 4), np.nan)] * (FRAMES - 2))).check(seq)
+    with pytest.raises(UserError, match=f"hold no finite pose for any of the sequence's {FRAMES} frames"):
+        tr.PoseSource.of(np.full((FRAMES, 4, 4), np.nan)).check(seq)

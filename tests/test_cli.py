@@ -118,7 +118,6 @@ def test_installed_console_script_never_prints_a_traceback(tmp_path):
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.forked
 def test_a_log_gets_progress_lines_and_quiet_runs_say_only_their_results(tmp_path):
     from taichi_remix.synth import generate
 

@@ -3,7 +3,6 @@ same figures from the folder; the ATE agrees with evo on the same files."""
 
 import json
 
-import pytest
 from click.testing import CliRunner
 from evo.core import metrics, sync
 from evo.tools import file_interface
@@ -14,8 +13,6 @@ from taichi_remix.config_files import load_config
 from taichi_remix.run_folder import config_hash
 from taichi_remix.synth import generate
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = pytest.mark.forked
 
 RUN_FILES = ("config.yaml", "run.json", "mesh.ply", "mesh_coarse.ply", "traj.txt", "traj_frontend.txt",
              "metrics.json", "trajectory.png", "mesh_error.ply", "timings.csv", "tracking.csv", "mapping.csv")

@@ -5,8 +5,7 @@ import pytest
 
 from taichi_remix.geometry import Intrinsics, make_pose, so3_exp
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 CAMERA = Intrinsics(40.0, 40.0, 19.5, 14.5, 40, 30)
 SQUARE_FACES = np.array([[0, 1, 2], [0, 2, 3]])

@@ -12,8 +12,6 @@ from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
 from taichi_remix.synth import generate, rebuild_scene
 
 VOXEL = 0.02
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = pytest.mark.forked
 
 
 @pytest.fixture(scope="module")

@@ -3,14 +3,10 @@ much of a drift injected into the poses of a synthetic sequence."""
 
 
 import numpy as np
-import pytest
 import torch
 
 from taichi_remix.config_files import load_config
 from taichi_remix.geometry import se3_exp
-
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = pytest.mark.forked
 
 
 def test_outgrowing_the_index_horizon_moves_no_keyframe():

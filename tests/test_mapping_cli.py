@@ -9,10 +9,6 @@ from taichi_remix.cli.main import cli
 
 from taichi_remix.synth import generate
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = pytest.mark.forked
-
-
 
 @pytest.mark.parametrize("poses", ["gt", pytest.param("tracked", marks=pytest.mark.slow)])
 def test_residual_run_writes_the_mixed_mesh_and_a_checkpoint(tmp_path, taichi_backend, poses):

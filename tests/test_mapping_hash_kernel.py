@@ -6,8 +6,7 @@ import torch
 
 from taichi_remix.nn.encoding import HashGrid, hash_interp
 
-# Each test in its own process: Taichi's threads in the pytest process would deadlock later forked tests.
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 
 def _lookup(interp, grid: HashGrid, points: torch.Tensor, grad_out: torch.Tensor):

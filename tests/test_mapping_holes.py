@@ -14,7 +14,7 @@ from taichi_remix.geometry import pixel_rays, transform_points
 from taichi_remix.io.sequence import open_sequence
 from taichi_remix.synth import generate
 
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 RADIUS = 0.10  # metres of wall blanked around the hole's centre: two coarse voxels across
 STEPS = 100

@@ -9,9 +9,6 @@ from taichi_remix.geometry import Intrinsics, make_pose, so3_exp
 from taichi_remix.mapping.keyframes import KeyframeDatabase, concat, sample_frame
 from taichi_remix.pose_store import PoseStore
 
-# Forked like the Taichi tests: torch work in the pytest parent process was seen to hang later forked
-# children (thread pools do not survive fork).
-pytestmark = pytest.mark.forked
 
 INTR = Intrinsics(100.0, 100.0, 39.5, 29.5, 80, 60)
 

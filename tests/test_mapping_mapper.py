@@ -10,8 +10,7 @@ from taichi_remix.eval.mesh_metrics import mesh_metrics, surface_samples
 from taichi_remix.io.sequence import open_sequence
 from taichi_remix.synth import generate
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 STEPS = 60
 RAYS = 1024

@@ -6,9 +6,6 @@ from taichi_remix.nn.decoder import ColorDecoder, ResidualField, SDFDecoder
 
 from taichi_remix.config import ResidualConfig
 
-# Forked like the Taichi tests: torch work in the pytest parent would leave its OpenMP pool
-# broken in the children that later forked tests run in (they hang).
-pytestmark = pytest.mark.forked
 
 BOUND_MIN = torch.tensor([-1.0, -1.0, -1.0])
 BOUND_MAX = torch.tensor([2.0, 1.0, 1.5])

@@ -7,10 +7,6 @@ import pytest
 import torch
 from taichi_remix.nn.encoding import PRIMES, HashGrid, OneBlob, level_cell_sizes
 
-# Forked like the Taichi tests: torch work in the pytest parent would leave its OpenMP pool
-# broken in the children that later forked tests run in (they hang).
-pytestmark = pytest.mark.forked
-
 
 def _slot(x: int, y: int, z: int, size: int) -> int:
     """instant-NGP's hash in uint32 arithmetic on Python ints (two's complement for negatives)."""

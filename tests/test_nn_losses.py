@@ -6,9 +6,6 @@ from taichi_remix.nn.decoder import ResidualField
 from taichi_remix.nn.losses import depth_loss, free_space_loss, rgb_loss, total_loss, tsdf_loss
 from taichi_remix.nn.render import composite, ray_points, render_weights, sample_depths
 
-# Forked like the Taichi tests: torch work in the pytest parent would leave its OpenMP pool
-# broken in the children that later forked tests run in (they hang).
-pytestmark = pytest.mark.forked
 
 # three rays of five samples: ray 0 sees a surface at 1 m, ray 1 has no depth, ray 2 sees 2 m
 Z = torch.tensor([[0.8, 0.95, 1.0, 1.08, 1.2], [0.5, 1.0, 1.5, 2.0, 2.5], [0.5, 1.0, 1.5, 2.5, 3.0]])

@@ -8,8 +8,6 @@ from taichi_remix.nn.pose_mlp import FreePoses, PoseMLP
 
 from taichi_remix.geometry import so3_exp as so3_exp_np
 
-pytestmark = pytest.mark.forked  # torch in the pytest parent breaks OpenMP in later forked tests
-
 
 def test_so3_exp_matches_numpy_and_log_inverts_it():
     w = torch.tensor([[0.3, -0.2, 0.1], [1e-9, 0.0, 0.0], [0.0, 2.5, -1.0], [0.0, 0.0, 0.0]], dtype=torch.float64)

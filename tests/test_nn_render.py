@@ -6,10 +6,6 @@ import pytest
 import torch
 from taichi_remix.nn.render import composite, ray_points, render_weights, sample_depths, valid_depth
 
-# Forked like the Taichi tests: torch work in the pytest parent would leave its OpenMP pool
-# broken in the children that later forked tests run in (they hang).
-pytestmark = pytest.mark.forked
-
 
 def _bell(s: float, trunc: float) -> float:
     x = s / trunc

@@ -10,9 +10,6 @@ from taichi_remix.eval.ate import ate_from_files
 from taichi_remix.io.trajectory import read_tum
 from taichi_remix.synth import generate
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = pytest.mark.forked
-
 
 def test_tracked_run_writes_the_trajectory_and_stays_on_ground_truth(tmp_path, taichi_backend):
     seq = generate(tmp_path / "seq", frames=25, width=160, height=120)

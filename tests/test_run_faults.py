@@ -48,7 +48,7 @@ def make_read_only(folder: Path, monkeypatch) -> None:
     monkeypatch.setattr(os, "mkdir", guard(os.mkdir))
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 @pytest.mark.parametrize("target", ["existing", "new"])
 def test_output_folder_not_writable(seq, tmp_path, monkeypatch, target):
     locked = tmp_path / "locked"
@@ -59,7 +59,7 @@ def test_output_folder_not_writable(seq, tmp_path, monkeypatch, target):
                  str(locked) if target == "existing" else str(out), alone=False)
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_output_path_is_a_file(seq, tmp_path):
     (tmp_path / "run").write_text("my notes")
     result = fuse(seq, tmp_path / "run", "--poses", "gt")
@@ -88,7 +88,7 @@ def test_the_sequence_folder_is_never_the_output_folder(seq, no_taichi):
     assert sorted(p.relative_to(seq) for p in seq.rglob("*")) == before
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_a_finished_run_is_replaced_only_with_force(seq, tmp_path):
     run = tmp_path / "run"
     assert fuse(seq, run, "--poses", "gt", "--no-eval").exit_code == 0
@@ -143,7 +143,7 @@ def test_disk_full_while_writing_a_checkpoint(seq, tmp_path):
     assert not [p.name for p in run.rglob(".*")]  # no temporary left behind
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_an_unreadable_frame_mid_run_is_skipped_with_a_warning(seq, tmp_path):
     truncate(seq / "depth" / f"{STAMPS[-1]}.png")  # past the frames checked when the sequence opens
     result = fuse(seq, tmp_path / "run", "--no-eval")
@@ -154,7 +154,7 @@ def test_an_unreadable_frame_mid_run_is_skipped_with_a_warning(seq, tmp_path):
     assert len(data_lines(tmp_path / "run" / "traj.txt")) == 4  # it keeps its place in the trajectory
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_unreadable_frames_beyond_the_limit_stop_the_run_keeping_the_frames_done(seq, tmp_path):
     truncate(seq / "depth" / f"{STAMPS[-1]}.png")
     result = fuse(seq, tmp_path / "run", "--no-eval", "--set", "system.max_unreadable_frames=0")
@@ -165,7 +165,7 @@ def test_unreadable_frames_beyond_the_limit_stop_the_run_keeping_the_frames_done
     assert (tmp_path / "run" / "checkpoint" / "state.pt").is_file()
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 @pytest.mark.parametrize("index", [2, 0], ids=["middle-frame", "first-frame"])
 def test_one_all_zero_depth_frame_is_skipped_with_a_warning(seq, tmp_path, index):
     path = seq / "depth" / f"{STAMPS[index]}.png"
@@ -182,7 +182,7 @@ def test_one_all_zero_depth_frame_is_skipped_with_a_warning(seq, tmp_path, index
     assert ok == ["0" if k == index else "1" for k in range(FRAMES)], ok
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_all_depth_frames_zero_is_an_error(seq, tmp_path):
     for t in STAMPS:
         assert cv2.imwrite(str(seq / "depth" / f"{t}.png"), np.zeros((H, W), np.uint16))
@@ -191,7 +191,7 @@ def test_all_depth_frames_zero_is_an_error(seq, tmp_path):
                  alone=False)
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_ground_truth_missing_runs_without_evaluation_and_says_so(seq, tmp_path):
     (seq / "groundtruth.txt").unlink()
     run = tmp_path / "run"
@@ -202,7 +202,7 @@ def test_ground_truth_missing_runs_without_evaluation_and_says_so(seq, tmp_path)
     assert len(data_lines(run / "traj.txt")) == FRAMES and (run / "mesh.ply").is_file()
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_cuda_requested_without_a_gpu_falls_back_with_a_notice():
     result = invoke("--arch", "cuda", "backend")
     assert result.exit_code == 0 and "Traceback" not in result.stderr, result.stderr
@@ -259,7 +259,7 @@ def test_ctrl_c_in_the_final_mapping_pass_ends_it_and_writes_every_output(tmp_pa
     assert 2 <= steps < final
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_resume_refuses_an_edited_config_and_follows_a_moved_sequence(seq, tmp_path):
     import json
 
@@ -280,7 +280,7 @@ def test_resume_refuses_an_edited_config_and_follows_a_moved_sequence(seq, tmp_p
     assert invoke("--arch", "cpu", "eval", run).exit_code == 0  # finds the frames where they are now
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_resume_refuses_a_checkpoint_frames_or_version_not_of_its_run(seq, synthetic, tmp_path, monkeypatch):
     every_frame = ["--poses", "gt", "--no-eval", "--set", "mapping.keyframe_every=1", "--set",
                    "system.checkpoint_every=1"]
@@ -314,7 +314,7 @@ class _Payload:
         return open, (str(self.path), "w")
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_resume_refuses_a_crafted_checkpoint_without_running_it(seq, tmp_path):
     import torch
 
@@ -371,7 +371,7 @@ def test_checkpoints_come_by_time_too_and_resume_without_one_starts_the_run_over
     assert (timed / "checkpoint" / "state.pt").is_file()
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 def test_a_recording_with_far_outliers_and_a_clock_reset_every_frame_runs_in_recording_order(tmp_path):
     """The traits of a user's RealSense D435 recording that used to crash the run or scramble it: about a
     tenth of the depth pixels read 10-41 m (millimetres, scale 1000), and every timestamp is the time
@@ -397,7 +397,7 @@ def test_a_recording_with_far_outliers_and_a_clock_reset_every_frame_runs_in_rec
     assert flags == ["1"] * n, flags  # every frame tracked (the reader keeps the file order: tested above)
 
 
-@pytest.mark.forked
+@pytest.mark.own_process
 @pytest.mark.parametrize("far_m, scale", [(40.0, 1000), (1000.0, 50)])
 def test_depth_no_volume_can_hold_is_skipped_or_dropped_and_counted(tmp_path, far_m, scale):
     """A tenth of the pixels at 40 m or 1 km: with no depth cut (``sensor.max_depth=0``) the volumes skip

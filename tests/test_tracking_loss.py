@@ -3,7 +3,6 @@
 import json
 
 import numpy as np
-import pytest
 from click.testing import CliRunner
 from small_runs import SMALL_SEARCH
 from taichi_remix.cli.main import cli
@@ -12,8 +11,6 @@ from taichi_remix.io.images import write_depth_png
 from taichi_remix.io.trajectory import read_tum
 from taichi_remix.synth import generate
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = pytest.mark.forked
 
 BLANK = range(20, 40)
 

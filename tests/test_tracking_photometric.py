@@ -81,7 +81,6 @@ def step_pose(pose: np.ndarray, step: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.usefixtures("taichi_backend")
-@pytest.mark.forked
 def test_the_refinement_kernel_sums_what_the_numpy_reference_does_and_its_system_is_the_cost_gradient():
     from taichi_remix.config_files import load_config
     from taichi_remix.tracking.refine import Photometric, _Terms
@@ -121,7 +120,6 @@ def test_the_refinement_kernel_sums_what_the_numpy_reference_does_and_its_system
 
 
 @pytest.mark.usefixtures("taichi_backend")
-@pytest.mark.forked
 def test_a_sideways_shift_in_front_of_a_wall_is_found_by_colour_only():
     from taichi_remix.config_files import load_config
     from taichi_remix.tracking.refine import Photometric, refine_pose

@@ -16,7 +16,7 @@ import pytest
 
 from taichi_remix.synth import generate
 
-pytestmark = [pytest.mark.slow, pytest.mark.forked]
+pytestmark = pytest.mark.slow
 
 
 @pytest.mark.parametrize("scene,seed", [("apartment", 2), ("room", 2), ("hall", 0)])

@@ -8,8 +8,7 @@ from scenes import SMALL, colour_image, plane_depth, sphere_depth
 from taichi_remix.geometry import backproject, se3_exp
 from taichi_remix.tracking.pst import build_template
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 TRUE_POSE = se3_exp(np.array([0.02, -0.01, 0.0, 0.01, 0.02, 0.0]))
 

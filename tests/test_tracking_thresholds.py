@@ -7,7 +7,7 @@ from scenes import SMALL, colour_image, plane_depth
 from taichi_remix.config_files import load_config
 from taichi_remix.io.frame import Frame
 
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 
 def test_thresholds_follow_the_running_noise_floor(tmp_path):

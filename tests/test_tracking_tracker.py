@@ -8,8 +8,7 @@ from taichi_remix.geometry import invert, so3_log
 from taichi_remix.io.sequence import open_sequence
 from taichi_remix.synth import generate
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 
 def pose_error(a, b):

@@ -7,8 +7,7 @@ import torch
 from scenes import SMALL, colour_image, plane_depth, sphere_depth
 from taichi_remix.geometry import make_pose, se3_exp, so3_exp
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 
 def make_volume(voxel=0.02, trunc=0.06, max_weight=np.inf, color=True):

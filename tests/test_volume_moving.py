@@ -7,8 +7,7 @@ from scenes import plane_depth
 from taichi_remix.config import MovingVolumeConfig
 from taichi_remix.geometry import Intrinsics, make_pose, so3_exp
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 INTR = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
 LOOK_ALONG_X = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera z -> world +x

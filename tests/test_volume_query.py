@@ -7,8 +7,7 @@ import torch
 from scenes import SMALL, colour_image, plane_depth, sphere_depth
 from taichi_remix.geometry import se3_exp
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,7 @@ import pytest
 from scenes import colour_image, plane_depth, sphere_depth
 from taichi_remix.geometry import Intrinsics, make_pose, se3_exp, so3_exp
 
-# Each test in its own process: Taichi 1.7.4 holds only ~16 pointer SNodes per process (see layout.py).
-pytestmark = [pytest.mark.usefixtures("taichi_backend"), pytest.mark.forked]
+pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 CENTER, RADIUS = np.array([0.1, -0.05, 1.2]), 0.3
 # Pixels of about 5 mm at 1.2 m, finer than the 1 cm voxels: projective fusion looks up the nearest
