@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from small_runs import SMALL_SEARCH
+import trimesh
+from small_runs import SMALL_MAPPING, SMALL_SEARCH
 
 import taichi_remix as tr
 from taichi_remix.errors import UserError
@@ -108,3 +109,22 @@ def test_a_pose_source_the_sequence_cannot_serve_is_refused_before_any_frame(seq
     tr.PoseSource.of(np.stack([np.eye(4)] * 2 + [np.full((4, 4), np.nan)] * (FRAMES - 2))).check(seq)
     with pytest.raises(UserError, match=f"hold no finite pose for any of the sequence's {FRAMES} frames"):
         tr.PoseSource.of(np.full((FRAMES, 4, 4), np.nan)).check(seq)
+
+
+def test_the_readme_api_example_runs_as_written(tmp_path, monkeypatch, taichi_release_backend):
+    """The README's Python API block, verbatim, on a small sequence at its path; only the config it loads
+    is shrunk (the tests' few small swarm templates and mapping steps)."""
+    import re
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = re.search(r"## Python API\n.*?```python\n(.*?)```", readme, re.S).group(1)
+    generate(tmp_path / "runs" / "demo-seq", frames=FRAMES, width=64, height=48)
+    load_config = tr.load_config
+    small = [item for item in SMALL_MAPPING if item != "--set"]
+    monkeypatch.setattr(tr, "load_config", lambda preset, *a: load_config(preset, "synthetic_exact", [*SMALL, *small]))
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})
+    rows = [line for line in (tmp_path / "traj.txt").read_text().splitlines() if not line.startswith("#")]
+    assert len(rows) == FRAMES
+    for name in ("mesh.ply", "mesh_coarse.ply"):
+        assert len(trimesh.load(tmp_path / name).faces) > 100, name
