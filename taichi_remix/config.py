@@ -176,8 +176,9 @@ class MappingConfig:
     keyframe_every: int = 5
     """Every K-th frame (by index) becomes a keyframe when it is fused
     (:class:`~taichi_remix.pose_store.PoseStore`)."""
-    keyframe_pixel_fraction: float = 0.05
-    """Fraction of a keyframe's valid-depth pixels kept in the database."""
+    keyframe_pixel_fraction: float = 0.2
+    """Fraction of a keyframe's valid-depth pixels kept in the database (see
+    :class:`~taichi_remix.mapping.keyframes.KeyframeDatabase` for why a fifth)."""
     map_every: int = 5
     """Run mapping (and BA) every this many frames (100 in lite)."""
     iterations: int = 5

@@ -183,8 +183,8 @@ def check_config(cfg: Config, sources: dict[str, str] | None = None) -> None:
 
 HASH_COPIES = 4
 """Copies of the hash tables a run holds: the weights, their gradients and Adam's two moments."""
-KEYFRAME_RAY_BYTES = 4 * (3 + 1 + 3) + 8
-"""Bytes of one stored keyframe ray: direction, depth and colour (float32), keyframe id (int64)."""
+KEYFRAME_RAY_BYTES = 2 * 2 + 4 + 3 + 4
+"""Bytes of one stored keyframe ray: pixel (int16 u, v), depth (float32), colour (uint8), keyframe (int32)."""
 KEYFRAME_PIXEL_BYTES = 4 * (1 + 3)
 """Bytes per kept pixel of the coarse grid's keyframe images (depth and colour, for re-integration)."""
 MEMORY_SHARE = 0.8

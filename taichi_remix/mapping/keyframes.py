@@ -1,7 +1,8 @@
-"""The keyframe database: a few percent of every keyframe's pixels, kept as rays.
+"""The keyframe database: a share of every keyframe's pixels, kept as rays.
 
-Rays are stored in the camera frame (direction with unit z, so a sample's distance along the ray is its
-depth) with their observed depth and colour; the poses are those of the run's
+A ray is stored as its pixel (u, v as int16), observed depth (float32), colour (uint8) and keyframe id
+(int32), 15 bytes, with each keyframe's intrinsics beside; its camera-frame direction (unit z, so a
+sample's distance along the ray is its depth) is computed when it is drawn. The poses are those of the run's
 :class:`~taichi_remix.pose_store.PoseStore`, so that bundle adjustment moves a keyframe without touching
 its rays. Storage grows by amortised doubling: the
 sequence length need not be known in advance (one of the authors' code's limits).
@@ -51,6 +52,14 @@ def frame_rays(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, pixels: np.
             torch.from_numpy(c))
 
 
+def _directions(pixels: Tensor, intrinsics: Tensor) -> Tensor:
+    """Camera-frame directions [n, 3] float32 (z = 1) of pixels [n, 2] (u, v) under intrinsics [n, 4]
+    (fx, fy, cx, cy), computed in float64 as :func:`~taichi_remix.geometry.pixel_rays` does."""
+    uv, k = pixels.double(), intrinsics.double()
+    return torch.stack([(uv[:, 0] - k[:, 2]) / k[:, 0], (uv[:, 1] - k[:, 3]) / k[:, 1],
+                        torch.ones_like(uv[:, 0])], 1).float()
+
+
 def to_world(pose: Tensor, dirs_cam: Tensor) -> tuple[Tensor, Tensor]:
     """Origins and world directions of camera-frame directions [n, 3] under poses [n, 4, 4] or [4, 4]."""
     R, t = pose[..., :3, :3], pose[..., :3, 3]
@@ -61,6 +70,12 @@ def to_world(pose: Tensor, dirs_cam: Tensor) -> tuple[Tensor, Tensor]:
 
 class KeyframeDatabase:
     """Rays of every keyframe (``fraction`` of its valid-depth pixels, seeded), at the poses of ``poses``.
+
+    A fifth of the pixels (the default): a thin board seen edge-on at eye level covers few pixels of any
+    keyframe, and with a twentieth the residual saw too few rays end on it (quick-start room: 6 of
+    46 080 ended within 3 cm of the surfaces the mixed mesh missed, 0.75 % of the truth); ``bench/meshes.py``
+    with 0.05 / 0.1 / 0.2: completion ratio at 5 cm 99.2 / 99.3 / 99.4 % (room), 99.7 / 99.8 / 99.8 %
+    (Kinect apartment), where the fine TSDF has 99.4 and 99.8 %, at the same run time.
 
     Args:
         poses: the run's keyframes and their poses (the database holds the rays of a prefix of them: the
@@ -75,10 +90,12 @@ class KeyframeDatabase:
         self.rng = np.random.default_rng(seed)
         self.size = 0
         self._count = 0
-        self._dirs = torch.empty(0, 3)
+        self._pixels = torch.empty(0, 2, dtype=torch.int16)
         self._depth = torch.empty(0)
-        self._rgb = torch.empty(0, 3)
-        self._kf = torch.empty(0, dtype=torch.int64)
+        self._rgb = torch.empty(0, 3, dtype=torch.uint8)
+        self._kf = torch.empty(0, dtype=torch.int32)
+        self._intrinsics = torch.empty(0, 4, dtype=torch.float64)
+        """[K, 4] fx, fy, cx, cy of each keyframe."""
         self._pose_stack: tuple[tuple[int, int], Tensor] | None = None
 
     def __len__(self) -> int:
@@ -91,28 +108,34 @@ class KeyframeDatabase:
         return self.store.frame_indices()[: self._count]
 
     def _reserve(self, n: int) -> None:
-        if n <= self._dirs.shape[0]:
+        if n <= self._depth.shape[0]:
             return
-        cap = max(n, 2 * self._dirs.shape[0], 1024)
+        cap = max(n, 2 * self._depth.shape[0], 1024)
 
         def grow(t: Tensor) -> Tensor:
             out = t.new_empty((cap,) + tuple(t.shape[1:]))
             out[: self.size] = t[: self.size]
             return out
 
-        self._dirs, self._depth, self._rgb, self._kf = map(grow, (self._dirs, self._depth, self._rgb, self._kf))
+        self._pixels, self._depth, self._rgb, self._kf = map(grow, (self._pixels, self._depth, self._rgb, self._kf))
 
     def add(self, depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, kf: int) -> None:
         """Keep ``fraction`` of the valid pixels of keyframe ``kf`` (the next of the store's) as rays."""
         if kf != self._count:
             raise ValueError(f"keyframe {kf} added after {self._count} keyframes")
+        if max(intr.width, intr.height) > np.iinfo(np.int16).max:
+            raise ValueError(f"images of {intr.width}x{intr.height} pixels are too large for the database")
         pixels = select_pixels(depth, self.fraction, self.rng)
-        dirs, d, c = frame_rays(depth, rgb, intr, pixels)
         n = len(pixels)
         self._reserve(self.size + n)
         sl = slice(self.size, self.size + n)
-        self._dirs[sl], self._depth[sl], self._rgb[sl] = dirs, d, c
+        v, u = np.divmod(pixels, intr.width)
+        self._pixels[sl] = torch.from_numpy(np.stack([u, v], 1).astype(np.int16))
+        self._depth[sl] = torch.from_numpy(depth.reshape(-1)[pixels].astype(np.float32))
+        self._rgb[sl] = torch.from_numpy(np.ascontiguousarray(rgb.reshape(-1, 3)[pixels], dtype=np.uint8))
         self._kf[sl] = kf
+        k = torch.tensor([[intr.fx, intr.fy, intr.cx, intr.cy]], dtype=torch.float64)
+        self._intrinsics = torch.cat([self._intrinsics, k])
         self.size += n
         self._count += 1
 
@@ -129,10 +152,14 @@ class KeyframeDatabase:
             self._pose_stack = (key, stack)
         return self._pose_stack[1]
 
+    def _rays(self, idx: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        kf = self._kf[idx].long()
+        return (_directions(self._pixels[idx], self._intrinsics[kf]), self._depth[idx],
+                self._rgb[idx].float() / 255.0, kf)
+
     def rays_of(self, kf: int) -> tuple[Tensor, Tensor, Tensor]:
         """Camera-frame directions, depths and colours of keyframe ``kf``."""
-        m = self._kf[: self.size] == kf
-        return self._dirs[: self.size][m], self._depth[: self.size][m], self._rgb[: self.size][m]
+        return self._rays(torch.nonzero(self._kf[: self.size] == kf).reshape(-1))[:3]
 
     def sample_camera(self, n: int, generator: torch.Generator | None = None
                       ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -142,8 +169,7 @@ class KeyframeDatabase:
         """
         if self.size == 0:
             raise ValueError("the keyframe database is empty")
-        idx = torch.randint(self.size, (n,), generator=generator)
-        return self._dirs[idx], self._depth[idx], self._rgb[idx], self._kf[idx]
+        return self._rays(torch.randint(self.size, (n,), generator=generator))
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> RayBatch:
         """``n`` rays as :meth:`sample_camera` draws them, in world space at the current poses."""
