@@ -17,6 +17,7 @@ peak memory.
     python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
     python bench/online.py --frames 60 --width 320 --height 240 --presets lite
     python bench/online.py --seq ../shared/data/3dmatch_seq01_nvblox --frames 3 --presets lite
+    python bench/online.py --presets lite --set mapping.final_iterations=100   # a config variant
 
 On a short sequence the warm-up (200 steps) and the final pass (100 steps) dominate taichi-remix's time
 per frame; they are paid once per run.
@@ -75,6 +76,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--presets", nargs="+", default=["lite", "full"], choices=["lite", "full"])
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a config override of every taichi-remix run (repeatable)")
     ap.add_argument("--out", help="folder for the run folders (default: a new temporary folder)")
     ap.add_argument("--reference", choices=["auto", "fused"], default="auto",
                     help="surface the meshes are scored against: the sequence's gt_mesh.ply (auto, when it has "
@@ -122,7 +125,8 @@ def main() -> None:
     for preset in args.presets:
         folder = out / preset
         _run([sys.executable, "-m", "taichi_remix", "--threads", str(args.threads), "fuse", seq, "--out", str(folder),
-              "--preset", preset, "--no-eval", "--max-frames", str(args.frames), "--force"], env)
+              "--preset", preset, "--no-eval", "--max-frames", str(args.frames), "--force",
+              *(item for o in args.set for item in ("--set", o))], env)
         metrics = _evaluate(folder, seq, reference, env)  # keeps the run entry fuse wrote: wall time, frames, memory
         run = metrics["run"]
         ms = 1e3 * run["wall_s"] / run["frames"]
