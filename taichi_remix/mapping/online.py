@@ -5,7 +5,7 @@ The first keyframe creates the mixed field and gets ``mapping.warmup_iterations`
 afterwards every frame whose index is a multiple of ``mapping.map_every`` gets ``mapping.iterations``
 mapping steps, then ``ba.iterations`` BA steps. After BA the corrected keyframe poses go back into the
 pose store (the mapper's next rays use them) and, with ``ba.reintegrate``, the coarse grid
-re-integrates every keyframe BA moved by more than :data:`REFUSE_MOTION`.
+re-integrates every keyframe BA moved by more than :data:`REINTEGRATE_MOTION`.
 
 Poses are the run's :class:`~taichi_remix.pose_store.PoseStore`'s: the frontend adds each keyframe there
 (at its tracked pose carried by the latest correction) before handing it over; BA writes its corrected
@@ -29,7 +29,7 @@ from .field import MixedField
 from .keyframes import KeyframeDatabase
 from .mapper import Mapper
 
-REFUSE_MOTION = 1e-3
+REINTEGRATE_MOTION = 1e-3
 """Metres (of translation, or of rotation at 1 m) a keyframe must move to be re-integrated."""
 
 CSV_TERMS = ("total", "rgb", "depth", "sdf", "fs", "smooth")
@@ -178,7 +178,7 @@ class OnlineMap:
         """Write BA's poses into the pose store (and re-integrate the keyframes that moved in the coarse
         grid)."""
         moved = {kf: pose for kf, pose in enumerate(self.ba.corrected_poses())
-                 if motion(self.poses.pose(kf), pose) > REFUSE_MOTION}
+                 if motion(self.poses.pose(kf), pose) > REINTEGRATE_MOTION}
         self.poses.correct(moved, len(self.keyframes))
         if self.cfg.ba.reintegrate and not self.network_only:
             for kf, pose in moved.items():
