@@ -79,6 +79,14 @@ def _crash_report(item: pytest.Item, status: int) -> pytest.TestReport:
                              f"the test's process died ({how}) while it ran", "call", [])
 
 
+def _log_start(item: pytest.Item) -> None:
+    item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
+
+
+def _log_finish(item: pytest.Item) -> None:
+    item.ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
+
+
 def _run_batch(session: pytest.Session, items: list[pytest.Item]) -> None:
     """Run ``items`` in forked children, reporting as they go; a crash restarts after the crashed item."""
     hook = session.config.hook
@@ -100,11 +108,9 @@ def _run_batch(session: pytest.Session, items: list[pytest.Item]) -> None:
         for kind, value in _messages(read_fd):
             if kind == "start":
                 if current is not None:
-                    items[current].ihook.pytest_runtest_logfinish(nodeid=items[current].nodeid,
-                                                                  location=items[current].location)
+                    _log_finish(items[current])
                 current, done = value, False
-                items[current].ihook.pytest_runtest_logstart(nodeid=items[current].nodeid,
-                                                             location=items[current].location)
+                _log_start(items[current])
             else:
                 report = hook.pytest_report_from_serializable(config=session.config, data=value)
                 items[current].ihook.pytest_runtest_logreport(report=report)
@@ -114,17 +120,12 @@ def _run_batch(session: pytest.Session, items: list[pytest.Item]) -> None:
                 os.waitpid(pid, 0)
                 return
         _, status = os.waitpid(pid, 0)
-        if current is None:
-            current, done = 0, False
-            items[0].ihook.pytest_runtest_logstart(nodeid=items[0].nodeid, location=items[0].location)
-        if current == len(items) - 1 and done and status == 0:
-            items[current].ihook.pytest_runtest_logfinish(nodeid=items[current].nodeid,
-                                                          location=items[current].location)
-            return
+        if current is None:  # died before its first test
+            current = 0
+            _log_start(items[0])
         if not done:
             items[current].ihook.pytest_runtest_logreport(report=_crash_report(items[current], status))
-        items[current].ihook.pytest_runtest_logfinish(nodeid=items[current].nodeid,
-                                                      location=items[current].location)
+        _log_finish(items[current])
         items = items[current + 1:]
 
 
