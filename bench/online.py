@@ -3,15 +3,16 @@ frame-to-model pipeline, on the same frames in the same run.
 
 Each system runs in its own process with the same thread count: ``fuse --preset P --no-eval`` (the
 command a user runs, with its worker thread, warm-up and final mapping pass), and Open3D's dense-SLAM
-model as ``bench/track.py`` runs it (ray cast, point-to-plane odometry, integration at our voxel size and
-truncation), which also writes its mesh. Every run folder is then scored by ``taichi-remix eval`` with
+model as ``bench/track.py`` runs it (ray cast, point-to-plane odometry, integration at our voxel size), which
+also writes its mesh, twice: at its own default truncation (8 voxels; the headline row the ratios divide
+by) and at ours. Every run folder is then scored by ``taichi-remix eval`` with
 the same culling, so the trajectories and meshes are measured alike: against the sequence's
 gt_mesh.ply, or on real frames without one against a TSDF that Open3D fuses at the reference poses
-(``--reference fused``; 1 cm voxels, every observed voxel kept). Then all three read a copy of the
+(``--reference fused``; 1 cm voxels, every observed voxel kept). Then every run and the reference read a copy of the
 sequence whose depth stops at ``--max-depth`` (6 m: where both systems cut), so the reference holds what
 the systems could fuse and the culling keeps what they saw. Prints wall time per frame
 (taichi-remix: from the first frame to the end of the final mapping pass, i.e. before meshing; Open3D:
-its per-frame total), the ratio to Open3D, ATE, the mesh's accuracy, completion and F1 at 5 cm, and
+its per-frame total), the ratio to Open3D at its defaults, ATE, the mesh's accuracy, completion and F1 at 5 cm, and
 peak memory.
 
     python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from common import depth_cut, fused_reference, require_open3d, synthetic
+from track import OPEN3D_TRUNC
 
 BENCH = Path(__file__).resolve().parent
 
@@ -51,6 +53,24 @@ def _evaluate(folder: Path, seq: str, reference: Path | None, env: dict) -> dict
     _run([sys.executable, "-m", "taichi_remix", "eval", str(folder), "--gt", seq, "--render-every", "1000000"]
          + gt_mesh, env)
     return json.loads((folder / "metrics.json").read_text())
+
+
+def _open3d(seq: str, args, config: str, folder: Path, mesh_weight: float, trunc_voxels: float, env: dict) -> dict:
+    """Open3D's frame-to-model run of ``bench/track.py`` (its JSON summary) at ``trunc_voxels`` (0: ours),
+    its trajectory and run record in ``folder`` for ``eval``."""
+    track = subprocess.run([sys.executable, str(BENCH / "track.py"), "--worker", "open3d", "--seq", seq, "--frames",
+                            str(args.frames), "--threads", str(args.threads), "--preset", "full", "--config",
+                            config, "--out", str(folder), "--mesh", str(folder / "mesh.ply"), "--o3d-blocks", "10000",
+                            "--o3d-mesh-weight", str(mesh_weight), "--trunc-voxels", str(trunc_voxels)],
+                           check=True, env=env, capture_output=True, text=True)
+    o3d = json.loads(track.stdout.strip().splitlines()[-1])
+    os.replace(o3d["trajectory"], folder / "traj.txt")
+    from taichi_remix.run_folder import RunFolder
+
+    RunFolder(folder).write_record(Path(seq), {"dataset": None, "intrinsics": None, "depth_scale": None, "start": 0,
+                                               "stride": 1, "max_frames": args.frames, "tolerance": 0.02},
+                                   command="open3d frame-to-model")  # for eval
+    return o3d
 
 
 def _row(name: str, ms: float, metrics: dict, rss: float, ref_ms: float | None) -> str:
@@ -102,25 +122,17 @@ def main() -> None:
     if args.reference == "fused" or not (Path(seq) / "gt_mesh.ply").is_file():
         seq = depth_cut(seq, args.frames, args.max_depth, out / "sequence")
         reference = fused_reference(seq, args.frames, out / "reference.ply", max_depth=args.max_depth)
-    config = dataset_config_for(detect_layout(seq), Path(seq)) or "full"  # Open3D at its voxel and truncation
+    config = dataset_config_for(detect_layout(seq), Path(seq)) or "full"  # Open3D at our voxel size
     # Open3D keeps voxels of weight > 3 (its default), none of a model of 3 frames: short ones keep all
     o3d_weight = 3.0 if args.frames > 10 else 0.5
-    o3d_dir = out / "open3d"
-    o3d_dir.mkdir(exist_ok=True)
-    track = subprocess.run([sys.executable, str(BENCH / "track.py"), "--worker", "open3d", "--seq", seq, "--frames",
-                            str(args.frames), "--threads", str(args.threads), "--preset", "full", "--config",
-                            config, "--out", str(o3d_dir),
-                            "--mesh", str(o3d_dir / "mesh.ply"), "--o3d-blocks", "10000",
-                            "--o3d-mesh-weight", str(o3d_weight)],
-                           check=True, env=env, capture_output=True, text=True)
-    o3d = json.loads(track.stdout.strip().splitlines()[-1])
-    os.replace(o3d["trajectory"], o3d_dir / "traj.txt")
-    from taichi_remix.run_folder import RunFolder
-
-    RunFolder(o3d_dir).write_record(Path(seq), {"dataset": None, "intrinsics": None, "depth_scale": None, "start": 0, "stride": 1,
-                                          "max_frames": args.frames, "tolerance": 0.02}, command="open3d frame-to-model")  # for eval
-    o3d_ms = o3d["total_ms"]["mean"] if o3d["total_ms"]["n"] else float(np.mean(o3d["per_frame_total_ms"]))
-    rows = [_row("Open3D", o3d_ms, _evaluate(o3d_dir, seq, reference, env), o3d["peak_rss_mib"], None)]
+    rows, o3d_ms = [], None
+    for label, trunc in ((f"Open3D tr {OPEN3D_TRUNC:g}", OPEN3D_TRUNC), ("Open3D tr ours", 0.0)):
+        o3d_dir = out / ("open3d" if trunc else "open3d-our-trunc")
+        o3d_dir.mkdir(exist_ok=True)
+        o3d = _open3d(seq, args, config, o3d_dir, o3d_weight, trunc, env)
+        ms = o3d["total_ms"]["mean"] if o3d["total_ms"]["n"] else float(np.mean(o3d["per_frame_total_ms"]))
+        rows.append(_row(label, ms, _evaluate(o3d_dir, seq, reference, env), o3d["peak_rss_mib"], o3d_ms))
+        o3d_ms = o3d_ms or ms  # the headline: Open3D at its own default truncation
 
     for preset in args.presets:
         folder = out / preset

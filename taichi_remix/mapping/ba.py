@@ -33,7 +33,7 @@ from ..nn.pose_mlp import FreePoses, PoseMLP
 from ..profiling import section
 from .field import MixedField, torch_threads
 from .keyframes import KeyframeDatabase, to_world
-from .optimiser_state import OptimiserState
+from .optimiser_state import OptimiserState, adam
 
 
 @contextlib.contextmanager
@@ -86,7 +86,7 @@ class BundleAdjuster(OptimiserState):
 
     def _new_optimizer(self) -> torch.optim.Adam:
         lr = self.cfg.ba.lr if self.mode == "rba" else self.cfg.ba.tba_lr
-        return torch.optim.Adam(self.model.parameters(), lr=lr, betas=tuple(self.cfg.mapping.betas))
+        return adam(self.model.parameters(), lr, tuple(self.cfg.mapping.betas))
 
     def _rebase(self) -> None:
         """Fold the current corrections into the base poses and zero the model's output."""

@@ -14,7 +14,7 @@ from ..nn.mapper import mapping_loss
 from ..profiling import section
 from .field import MixedField, torch_threads
 from .keyframes import KeyframeDatabase, RayBatch, concat, sample_frame
-from .optimiser_state import OptimiserState
+from .optimiser_state import OptimiserState, adam
 
 WEIGHTS = ("w_rgb", "w_depth", "w_sdf", "w_fs", "w_smooth")
 
@@ -104,4 +104,4 @@ class Mapper(OptimiserState):
         return self.last
 
     def _new_optimizer(self) -> torch.optim.Adam:
-        return torch.optim.Adam(self.field.network.parameters(), lr=self.cfg.lr, betas=tuple(self.cfg.betas))
+        return adam(self.field.network.parameters(), self.cfg.lr, tuple(self.cfg.betas))

@@ -1,6 +1,16 @@
-"""Pickling a step's owner with its optimiser as a state_dict, so that checkpoints hold no optimiser object."""
+"""The optimiser of mapping and BA steps, and pickling a step's owner with its optimiser as a state_dict, so
+that checkpoints hold no optimiser object."""
+
+from collections.abc import Iterable
 
 import torch
+
+
+def adam(params: Iterable[torch.nn.Parameter], lr: float, betas: tuple[float, float]) -> torch.optim.Adam:
+    """Adam updating each parameter tensor in one fused kernel (torch's ``fused=True``): over the hash
+    table (16 x 2^16 x 2 floats) a step took 6.5 ms in the per-operation form and 0.8 ms fused, on 2 CPU
+    threads; a lite mapping step is about 110 ms."""
+    return torch.optim.Adam(params, lr=lr, betas=betas, fused=True)
 
 
 class OptimiserState:
