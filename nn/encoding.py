@@ -260,4 +260,8 @@ class OneBlob(torch.nn.Module):
         """
         u = ((points - self.bound_min) / (self.bound_max - self.bound_min)).clamp(0, 1)
         z = (u[..., None] - self.centres) * self.bins
-        return torch.exp(-0.5 * z.square()).flatten(-2)
+        if z.requires_grad:  # bundle adjustment moves the points: the graph keeps z
+            return torch.exp(-0.5 * z.square()).flatten(-2)
+        # In place, the same operations: on a mapping step's 65k points the fresh [N, 3, bins] temporaries
+        # cost 4x the arithmetic (7.2 -> 1.5 ms on 2 threads).
+        return z.square_().mul_(-0.5).exp_().flatten(-2)
