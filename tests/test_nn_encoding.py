@@ -180,3 +180,17 @@ def test_oneblob_differentiable_inside_the_box():
     assert torch.isfinite(grad).all() and (grad != 0).all()
     with pytest.raises(ValueError):
         OneBlob(torch.ones(3), torch.zeros(3))
+
+
+def test_oneblob_in_place_path_equals_the_differentiable_one():
+    """Points that need no gradient (mapping) take the in-place path; it gives the same values bit for bit
+    and leaves the points alone."""
+    blob = OneBlob(torch.tensor([-3.0, -2.0, -1.0]), torch.tensor([3.0, 2.0, 5.0]), bins=16)
+    points = torch.rand(500, 3, generator=torch.Generator().manual_seed(0)) * 8 - 4  # some outside the box
+    before = points.clone()
+    plain = blob(points)
+    moving = points.clone().requires_grad_(True)
+    graph = blob(moving)
+    assert graph.requires_grad and not plain.requires_grad
+    assert torch.equal(plain, graph.detach())
+    assert torch.equal(points, before)
