@@ -6,7 +6,10 @@ moving volume, fine and coarse fusion; or fusion at ground-truth poses). Backend
 :class:`~taichi_remix.mapping.online.OnlineMap` (keyframes, mapping, BA, re-integration), run either inline
 after each frame (``system.deterministic``: one thread, reproducible) or in a worker thread fed through a
 queue. The frontend never runs more than ``system.max_lead_frames`` frames ahead of the oldest frame the
-worker has not finished.
+worker has not finished, and it waits for the warm-up on the first keyframe, as an inline run does. While
+the frontend ran up to 30 frames ahead instead (the coarse grid the residual is learned over growing
+beneath the warm-up, which had one thread), the quick start's rendered colours came out 0.7-1.2 dB worse
+(PSNR 25.5-25.9 against 26.7 dB with ``max_lead_frames`` 1 or inline).
 
 Threads and Taichi: Taichi 1.7.4 is not thread-safe and holds the GIL while a kernel runs, so every
 Taichi call runs under :data:`~taichi_remix.backend.TAICHI_LOCK` (the frontend holds it for a whole
@@ -134,7 +137,10 @@ class Reconstruction:
             if self.threaded:
                 if self._worker is None:
                     self._worker = _Worker(self.online_map, self.cfg.system.max_lead_frames)
+                warm_up = self.online_map.mapper is None  # this frame may start the warm-up
                 losses = self._worker.submit(frame, map_pose, keyframe, self.on_mapping)
+                if warm_up:  # the frontend waits for it (see the module note)
+                    self._worker.drain(self.on_mapping)
             else:
                 losses = self.online_map.on_frame(frame, map_pose, keyframe)
         return Progress(tracked, frame, losses)

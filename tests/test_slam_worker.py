@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from small_runs import SMALL_MAPPING, SMALL_SEARCH
 
 from taichi_remix.slam import _Worker
 
@@ -109,3 +110,35 @@ def test_while_the_frontend_waits_mapping_may_use_every_thread_and_says_what_it_
     assert heard[-1] is None  # the wait ended
     assert any(mapping.idle_seen) and not mapping.idle_seen[0]  # all threads only once the frontend waited
     assert mapping.frontend_idle is False
+
+
+def test_a_threaded_run_tracks_its_second_frame_after_the_warm_up(tmp_path, monkeypatch, taichi_release_backend):
+    """The frontend waits for the first keyframe's warm-up, as an inline run does: running ahead, it grew
+    the coarse grid beneath the warm-up (the quick start's colours 0.7-1.2 dB worse)."""
+    import taichi_remix as tr
+    from taichi_remix.mapping.mapper import Mapper
+    from taichi_remix.synth import generate
+
+    step = Mapper.step
+
+    def slow_step(self, current_frame=None):  # a frontend running ahead would overtake the warm-up
+        time.sleep(0.05)
+        return step(self, current_frame)
+
+    monkeypatch.setattr(Mapper, "step", slow_step)
+    seq = tr.open_sequence(generate(tmp_path / "seq", frames=4, width=64, height=48))
+    small = [item for item in SMALL_SEARCH + SMALL_MAPPING if item != "--set"]
+    recon = tr.Reconstruction(tr.load_config("lite", "synthetic_exact", [*small, "mapping.warmup_iterations=8"]),
+                              poses="gt")
+    assert recon.threaded
+    steps_when_tracked = []
+    track_and_fuse = recon.frontend.track_and_fuse
+
+    def recording(frame):
+        mapper = recon.online_map.mapper
+        steps_when_tracked.append(0 if mapper is None else mapper.steps)
+        return track_and_fuse(frame)
+
+    recon.frontend.track_and_fuse = recording
+    assert recon.run(seq).finished
+    assert steps_when_tracked == [0, 8, 8, 8]  # no mapping call between the warm-up and the final pass

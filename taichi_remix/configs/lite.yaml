@@ -5,12 +5,13 @@ tracking:
 mapping:
   map_every: 100
   iterations: 3
-  # Steps moved from the first frame's warm-up to the final pass over every keyframe: the same mixed mesh
-  # in 5/6 of the steps (deterministic quick-start room: accuracy 0.57 cm, ratio 99.2 %, F1 0.996 either
-  # way, PSNR 26.44 -> 26.24 dB, run 42 -> 34 s; bench/meshes.py, Kinect apartment: 0.62 -> 0.64 cm,
-  # ratio 99.7 %, 53 -> 46 s). 50 warm-up steps kept the geometry but lost 1.7 dB of colour (24.75 dB).
+  # 100 warm-up steps (50 kept the geometry but lost 1.7 dB of colour) and 100 final steps over every
+  # keyframe. Quick-start room, the frontend waiting for the warm-up (taichi_remix/slam.py): mesh
+  # accuracy 0.57 cm, ratio 99.4 %, F1 0.997 with 150 or 100 final steps, PSNR 26.70 -> 26.30 dB, run 51
+  # -> 44 s; 300-frame 640x480 Kinect room: F1 0.986 -> 0.985, PSNR 24.06 -> 23.98 dB, 263 -> 246 ms a
+  # frame (one run each; threaded runs of that room vary by 0.1 cm in accuracy).
   warmup_iterations: 100
-  final_iterations: 150
+  final_iterations: 100
   surface_samples: 21
   uniform_samples: 11
 ba:
