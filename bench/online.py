@@ -3,25 +3,24 @@ frame-to-model pipeline, on the same frames in the same run.
 
 Each system runs in its own process with the same thread count: ``fuse --preset P --no-eval`` (the
 command a user runs, with its worker thread, warm-up and final mapping pass), and Open3D's dense-SLAM
-model as ``bench/track.py`` runs it (ray cast, point-to-plane odometry, integration at our voxel size), which
-also writes its mesh, twice: at its own default truncation (8 voxels; the headline row the ratios divide
-by) and at ours. Every run folder is then scored by ``taichi-remix eval`` with
-the same culling, so the trajectories and meshes are measured alike: against the sequence's
-gt_mesh.ply, or on real frames without one against a TSDF that Open3D fuses at the reference poses
-(``--reference fused``; 1 cm voxels, every observed voxel kept). Then every run and the reference read a copy of the
-sequence whose depth stops at ``--max-depth`` (6 m: where both systems cut), so the reference holds what
-the systems could fuse and the culling keeps what they saw. Prints wall time per frame
-(taichi-remix: from the first frame to the end of the final mapping pass, i.e. before meshing; Open3D:
-its per-frame total), the ratio to Open3D at its defaults, ATE, the mesh's accuracy, completion and F1 at 5 cm, and
-peak memory.
+model as ``bench/track.py`` runs it (ray cast, point-to-plane odometry, integration at our voxel size),
+which also writes its mesh, twice: at its own default truncation (8 voxels; the headline row the ratios
+divide by) and at ours. Every run folder is then scored by ``taichi-remix eval`` with the same culling, so
+the trajectories and meshes are measured alike: against the sequence's gt_mesh.ply, or on real frames
+without one against a TSDF that Open3D fuses at the reference poses (``--reference fused``; 1 cm voxels,
+every observed voxel kept). Then every run and the reference read a copy of the sequence whose depth
+stops at ``--max-depth`` (6 m: where both systems cut), so the reference holds what the systems could
+fuse and the culling keeps what they saw. Prints wall time per frame (taichi-remix: from the first frame
+to the end of the final mapping pass, i.e. before meshing; Open3D: its per-frame total), the ratio to
+Open3D at its defaults, ATE, the mesh's accuracy, completion and F1 at 5 cm, and peak memory.
 
     python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
     python bench/online.py --frames 60 --width 320 --height 240 --presets lite
     python bench/online.py --seq ../shared/data/3dmatch_seq01_nvblox --frames 3 --presets lite
-    python bench/online.py --presets lite --set mapping.final_iterations=100   # a config variant
+    python bench/online.py --presets lite --set mapping.final_iterations=50    # a config variant
 
-On a short sequence the warm-up (200 steps) and the final pass (100 steps) dominate taichi-remix's time
-per frame; they are paid once per run.
+On a short sequence the warm-up (100 steps in lite, 200 in full) and the final pass (100 steps) dominate
+taichi-remix's time per frame; they are paid once per run.
 """
 
 import argparse
@@ -55,21 +54,23 @@ def _evaluate(folder: Path, seq: str, reference: Path | None, env: dict) -> dict
     return json.loads((folder / "metrics.json").read_text())
 
 
-def _open3d(seq: str, args, config: str, folder: Path, mesh_weight: float, trunc_voxels: float, env: dict) -> dict:
+def _open3d(seq: str, args, config: str, folder: Path, mesh_weight: float, trunc_voxels: float,
+            env: dict) -> dict:
     """Open3D's frame-to-model run of ``bench/track.py`` (its JSON summary) at ``trunc_voxels`` (0: ours),
     its trajectory and run record in ``folder`` for ``eval``."""
-    track = subprocess.run([sys.executable, str(BENCH / "track.py"), "--worker", "open3d", "--seq", seq, "--frames",
-                            str(args.frames), "--threads", str(args.threads), "--preset", "full", "--config",
-                            config, "--out", str(folder), "--mesh", str(folder / "mesh.ply"), "--o3d-blocks", "10000",
-                            "--o3d-mesh-weight", str(mesh_weight), "--trunc-voxels", str(trunc_voxels)],
+    track = subprocess.run([sys.executable, str(BENCH / "track.py"), "--worker", "open3d", "--seq", seq,
+                            "--frames", str(args.frames), "--threads", str(args.threads), "--preset", "full",
+                            "--config", config, "--out", str(folder), "--mesh", str(folder / "mesh.ply"),
+                            "--o3d-blocks", "10000", "--o3d-mesh-weight", str(mesh_weight),
+                            "--trunc-voxels", str(trunc_voxels)],
                            check=True, env=env, capture_output=True, text=True)
     o3d = json.loads(track.stdout.strip().splitlines()[-1])
     os.replace(o3d["trajectory"], folder / "traj.txt")
     from taichi_remix.run_folder import RunFolder
 
-    RunFolder(folder).write_record(Path(seq), {"dataset": None, "intrinsics": None, "depth_scale": None, "start": 0,
-                                               "stride": 1, "max_frames": args.frames, "tolerance": 0.02},
-                                   command="open3d frame-to-model")  # for eval
+    options = {"dataset": None, "intrinsics": None, "depth_scale": None, "start": 0, "stride": 1,
+               "max_frames": args.frames, "tolerance": 0.02}
+    RunFolder(folder).write_record(Path(seq), options, command="open3d frame-to-model")  # for eval
     return o3d
 
 

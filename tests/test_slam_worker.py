@@ -112,7 +112,8 @@ def test_while_the_frontend_waits_mapping_may_use_every_thread_and_says_what_it_
     assert mapping.frontend_idle is False
 
 
-def test_a_threaded_run_tracks_its_second_frame_after_the_warm_up(tmp_path, monkeypatch, taichi_release_backend):
+def test_a_threaded_run_tracks_its_second_frame_after_the_warm_up(tmp_path, monkeypatch,
+                                                                  taichi_release_backend):
     """The frontend waits for the first keyframe's warm-up, as an inline run does: running ahead, it grew
     the coarse grid beneath the warm-up (the quick start's colours 0.7-1.2 dB worse)."""
     import taichi_remix as tr
@@ -128,8 +129,8 @@ def test_a_threaded_run_tracks_its_second_frame_after_the_warm_up(tmp_path, monk
     monkeypatch.setattr(Mapper, "step", slow_step)
     seq = tr.open_sequence(generate(tmp_path / "seq", frames=4, width=64, height=48))
     small = [item for item in SMALL_SEARCH + SMALL_MAPPING if item != "--set"]
-    recon = tr.Reconstruction(tr.load_config("lite", "synthetic_exact", [*small, "mapping.warmup_iterations=8"]),
-                              poses="gt")
+    cfg = tr.load_config("lite", "synthetic_exact", [*small, "mapping.warmup_iterations=8"])
+    recon = tr.Reconstruction(cfg, poses="gt")
     assert recon.threaded
     steps_when_tracked = []
     track_and_fuse = recon.frontend.track_and_fuse
