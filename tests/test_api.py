@@ -54,9 +54,8 @@ def test_a_tracked_run_returns_its_trajectory_health_timings_and_meshes(seq_path
 @pytest.mark.slow
 def test_fifty_reconstructions_are_created_and_freed_in_one_process(seq_path, taichi_release_backend):
     """Taichi cannot free sparse fields: a process died on its fourth reconstruction until a collected
-    volume's fields went to the next volume of the same layout (taichi_remix/volume/storage.py)."""
-    import gc
-
+    volume's fields went to the next volume of the same layout (taichi_remix/volume/storage.py); a
+    dropped reconstruction needs no ``gc.collect()`` from its user."""
     seq = tr.open_sequence(seq_path, max_frames=2)
     frames = [seq[i] for i in range(len(seq))]
     cfg = small_config()
@@ -68,7 +67,6 @@ def test_fifty_reconstructions_are_created_and_freed_in_one_process(seq_path, ta
         fields.add(id(rec.frontend.fusion.coarse.volume.fields))
         poses.append(rec.poses)
         del rec
-        gc.collect()
     assert len(fields) <= 2  # the first reconstruction's fields, reused by each one after
     np.testing.assert_allclose(poses[-1], poses[0], atol=1e-6)  # reused fields start clear: the same run
 

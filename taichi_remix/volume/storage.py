@@ -12,6 +12,7 @@ every layout a process has used stay allocated, as they would in a process that 
 
 from __future__ import annotations
 
+import gc
 import threading
 import weakref
 from collections.abc import Callable, Hashable
@@ -61,12 +62,23 @@ def _give_back(key: Hashable, fields: object) -> None:
         _FREE.setdefault(key, []).append(fields)
 
 
-def reuse(owner: object, key: Hashable, make: Callable[[], T]) -> tuple[T, bool]:
-    """Fields of layout ``key`` for ``owner``: those a collected owner left (True: they hold its data until
-    cleared), else ``make()`` (False). They return to the pool when ``owner`` is garbage-collected."""
+def _take(key: Hashable) -> object | None:
     with _LOCK:
         free = _FREE.get(key)
-        fields = free.pop() if free else None
+        return free.pop() if free else None
+
+
+def reuse(owner: object, key: Hashable, make: Callable[[], T]) -> tuple[T, bool]:
+    """Fields of layout ``key`` for ``owner``: those a collected owner left (True: they hold its data until
+    cleared), else ``make()`` (False). They return to the pool when ``owner`` is garbage-collected.
+
+    A dropped volume is often in a reference cycle (Taichi's compiled kernels keep their arguments), so
+    before making new fields this collects the garbage: a volume waiting for the cycle collector would
+    otherwise make each next one allocate (a test module's fixtures died of it on the tenth volume)."""
+    fields = _take(key)
+    if fields is None:
+        gc.collect()
+        fields = _take(key)
     reused = fields is not None
     if fields is None:
         fields = make()
