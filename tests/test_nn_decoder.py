@@ -109,3 +109,22 @@ def test_smoothness_lattice_placed_inside_the_box():
     origin = seen[0]
     assert (origin >= BOUND_MIN + 0.05).all()
     assert (origin + 7 * 0.1 <= BOUND_MAX - 0.05 + 0.1).all()
+
+
+def test_a_first_layer_by_parts_equals_the_concatenated_mlp_forward_and_backward():
+    from taichi_remix.nn.decoder import _mlp, _mlp_of_parts
+
+    torch.manual_seed(0)
+    mlp = _mlp(7, 5, 3)
+    moving = torch.randn(50, 4, requires_grad=True)  # gets a gradient; the other parts do not
+    parts = [moving, torch.randn(50, 2), torch.randn(50, 1)]
+    by_parts = _mlp_of_parts(mlp, parts)
+    by_parts.square().sum().backward()
+    grads = [moving.grad.clone()] + [p.grad.clone() for p in mlp.parameters()]
+    moving.grad = None
+    mlp.zero_grad()
+    whole = mlp(torch.cat(parts, dim=1))
+    whole.square().sum().backward()
+    torch.testing.assert_close(by_parts, whole)
+    for got, want in zip(grads, [moving.grad] + [p.grad for p in mlp.parameters()]):
+        torch.testing.assert_close(got, want)
