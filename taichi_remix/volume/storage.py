@@ -72,9 +72,10 @@ def reuse(owner: object, key: Hashable, make: Callable[[], T]) -> tuple[T, bool]
     """Fields of layout ``key`` for ``owner``: those a collected owner left (True: they hold its data until
     cleared), else ``make()`` (False). They return to the pool when ``owner`` is garbage-collected.
 
-    A dropped volume is often in a reference cycle (Taichi's compiled kernels keep their arguments), so
-    before making new fields this collects the garbage: a volume waiting for the cycle collector would
-    otherwise make each next one allocate (a test module's fixtures died of it on the tenth volume)."""
+    A dropped volume that ran a kernel outlives its last reference (Taichi's kernel compilation leaves
+    its arguments in reference cycles: measured here, freed only by ``gc.collect()``), so before making
+    new fields this collects the garbage: a volume waiting for the cycle collector would otherwise make
+    each next one allocate (a test module's fixtures died of it on the tenth volume)."""
     fields = _take(key)
     if fields is None:
         gc.collect()
