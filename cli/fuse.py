@@ -28,6 +28,9 @@ if TYPE_CHECKING:
     from taichi_remix.slam import Reconstruction
 
 ATE_EVERY = 10  # frames between running-ATE updates on the progress line
+# The progress line's ms/step is the median of this many latest mapping steps: the whole run's median, which
+# the warm-up dominates, showed 204 ms/step through a full run whose steps beside tracking took 336 ms.
+RECENT_STEPS = 20
 RUN_SETTINGS = ("poses", "out", "residual", "ba", "preset", "config_file", "overrides", "dataset", "intrinsics",
                 "depth_scale", "start", "stride", "max_frames", "tolerance")  # fixed by the run: not with --resume
 
@@ -255,7 +258,7 @@ def _stream(run: _Run, should_stop: _Stop) -> bool:
             n = recon.next_frame
             if report.losses:
                 status["map"] = (f"map loss {report.losses['total']:.4f} "
-                                 f"({recon.online_map.ms_per_step('map'):.0f} ms/step)")
+                                 f"({recon.online_map.ms_per_step('map', RECENT_STEPS):.0f} ms/step)")
             if truth is not None and recon.pose_source.tracks and n % ATE_EVERY == 0 and n >= 3:
                 try:
                     status["ate"] = f"ATE {100 * ate(recon.timestamps, recon.frontend_poses, *truth).rmse:.2f} cm"

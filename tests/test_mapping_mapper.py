@@ -69,3 +69,29 @@ def test_mapping_lowers_the_loss_and_the_mixed_mesh_beats_the_coarse_one(tmp_pat
     err = np.abs(depth[both] - observed[both])
     print(f"rendered depth: median error {100 * np.median(err):.2f} cm")
     assert np.median(err) < 0.03 and rgb.shape == (intr.height, intr.width, 3)
+
+
+def test_the_step_time_is_the_median_of_the_whole_run_or_of_its_latest_steps(tmp_path):
+    """The progress line shows the latest steps' median: the whole run's, dominated by the warm-up, hid
+    the slower steps beside tracking."""
+    from taichi_remix.mapping.online import OnlineMap
+    from taichi_remix.pose_store import PoseStore
+    from taichi_remix.volume.coarse import CoarseGrid
+
+    seq = generate(tmp_path / "seq", frames=6, width=80, height=60)
+    cfg = load_config(config="synthetic", overrides=["mapping.warmup_iterations=3", "mapping.map_every=5",
+                                                     "mapping.iterations=2", "mapping.rays_per_step=64",
+                                                     "ba.mode=none"])
+    coarse = CoarseGrid(cfg.coarse)
+    poses = PoseStore(cfg.mapping.keyframe_every)
+    mapping = OnlineMap(cfg, coarse, poses, threads=THREADS)
+    for f in open_sequence(str(seq)):
+        keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
+        if keyframe is not None:
+            coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
+        mapping.on_frame(f, f.gt_pose, keyframe)
+    ms = mapping.mapper.step_ms
+    assert len(ms) == 5 and mapping.steps("map") == 5  # 3 warm-up steps, 2 at frame 5
+    assert mapping.ms_per_step("map") == np.median(ms)
+    assert mapping.ms_per_step("map", 2) == np.median(ms[-2:]) != np.median(ms)
+    assert np.isnan(mapping.ms_per_step("ba"))

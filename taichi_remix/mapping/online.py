@@ -193,9 +193,10 @@ class OnlineMap:
             rows.append(f"{i},{kind},{ms:.2f}," + ",".join(f"{terms.get(n, float('nan')):.6g}" for n in CSV_TERMS))
         return "\n".join(rows) + "\n"
 
-    def ms_per_step(self, kind: str = "map") -> float:
-        """Median milliseconds of a ``map``, ``ba`` or ``final`` step so far (nan before any)."""
-        ms = [h[1] for h in self.history if h[0] == kind]
+    def ms_per_step(self, kind: str = "map", last: int | None = None) -> float:
+        """Median milliseconds of a ``map``, ``ba`` or ``final`` step so far, or of the ``last`` few of them
+        (nan before any)."""
+        ms = [h[1] for h in self.history if h[0] == kind][-last if last else None:]
         return float(np.median(ms)) if ms else float("nan")
 
     def steps(self, kind: str = "map") -> int:
