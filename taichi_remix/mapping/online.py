@@ -196,7 +196,9 @@ class OnlineMap:
     def ms_per_step(self, kind: str = "map", last: int | None = None) -> float:
         """Median milliseconds of a ``map``, ``ba`` or ``final`` step so far, or of the ``last`` few of them
         (nan before any)."""
-        ms = [h[1] for h in self.history if h[0] == kind][-last if last else None:]
+        ms = [h[1] for h in self.history if h[0] == kind]
+        if last:
+            ms = ms[-last:]
         return float(np.median(ms)) if ms else float("nan")
 
     def steps(self, kind: str = "map") -> int:
