@@ -119,3 +119,41 @@ def test_a_frame_without_depth_is_flagged(sequence, tmp_path):
     result = Tracker(cfg.tracking, template_cache=tmp_path).track(blank, volume, f0.gt_pose)
     assert not result.ok and result.valid_points == 0
     np.testing.assert_allclose(result.pose, f0.gt_pose)
+
+
+def test_a_tracked_frame_is_turned_to_grey_once_and_remembered_as_from_scratch(sequence, tmp_path, monkeypatch):
+    from taichi_remix.tracking import photometric, tracker as tracker_module
+    from taichi_remix.tracking.tracker import Tracker
+    from taichi_remix.volume.moving import MovingVolume
+
+    cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[1024, 512, 256]",
+                                                      "tracking.templates_per_size=1",
+                                                      "moving_volume.voxel_size=0.02"])
+    assert cfg.tracking.photometric_weight > 0
+    frames = list(sequence)
+    volume = MovingVolume(cfg.moving_volume, frames[0].gt_pose[:3, 3])
+    volume.integrate(frames[0].depth, frames[0].rgb, frames[0].intrinsics, frames[0].gt_pose)
+    tracker = Tracker(cfg.tracking, template_cache=tmp_path)
+    tracker.remember(frames[0], frames[0].gt_pose)
+    calls = []
+    real_grey = photometric.grey
+
+    def counted(rgb, *args):
+        calls.append(rgb)
+        return real_grey(rgb, *args)
+
+    monkeypatch.setattr(tracker_module, "grey", counted)
+    monkeypatch.setattr(photometric, "grey", counted)
+    result = tracker.track(frames[1], volume, frames[0].gt_pose)
+    tracker.remember(frames[1], result.pose)
+    assert len(calls) == 1  # track() read it; remember() took that image
+    tracker.remember(frames[2], frames[2].gt_pose)  # a frame track() did not read: computed afresh
+    assert len(calls) == 2
+    monkeypatch.undo()
+    reused = Tracker(cfg.tracking, template_cache=tmp_path)
+    reused.remember(frames[0], frames[0].gt_pose)
+    reused.track(frames[1], volume, frames[0].gt_pose)
+    reused.remember(frames[1], result.pose)
+    scratch = photometric.PhotometricReference(frames[1].rgb, frames[1].depth, frames[1].intrinsics, result.pose)
+    assert np.array_equal(reused.reference.channels, scratch.channels)
+    assert scratch.channels.dtype == np.float32 and scratch.channels.shape == (120, 160, 3)

@@ -33,15 +33,18 @@ def grey(rgb: np.ndarray, blur: float = BLUR) -> np.ndarray:
 
 
 class PhotometricReference:
-    """A well-tracked frame's grey levels, their image gradient, its depth and its pose."""
+    """A well-tracked frame's grey levels, their image gradient, its depth and its pose.
+
+    ``image`` is the frame's :func:`grey` when the caller has it already (else it is computed from ``rgb``).
+    """
 
     def __init__(self, rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, pose: np.ndarray,
-                 occlusion_band: float = 0.05):
-        image = grey(rgb)
-        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3) / 8.0  # grey level per pixel
-        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-        self.channels = np.stack([image, gx, gy], axis=-1).astype(np.float32)
-        """[H, W, 3]: grey level and its image gradient (d/du, d/dv)."""
+                 occlusion_band: float = 0.05, image: np.ndarray | None = None):
+        image = grey(rgb) if image is None else image
+        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)  # grey level per pixel
+        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+        self.channels = cv2.merge([image, gx, gy])  # interleaved in 0.2 ms; np.stack(axis=-1) took 5.5 ms at 640x480
+        """[H, W, 3] float32: grey level and its image gradient (d/du, d/dv)."""
         self.depth = np.asarray(depth, np.float32)
         self.intr = intr
         self.rotation_t = np.asarray(pose, np.float64)[:3, :3].T

@@ -102,11 +102,15 @@ class Tracker:
         not a deque, as checkpoints hold plain containers)."""
         self.reference: PhotometricReference | None = None
         """The last frame passed to :meth:`remember` (the photometric term's reference)."""
+        self._grey: tuple[int, np.ndarray] | None = None
+        """(index, grey levels) of the frame :meth:`track` last read grey levels of, for :meth:`remember`."""
 
     def remember(self, frame: Frame, pose: np.ndarray) -> None:
         """Keep ``frame`` at ``pose`` (a well-tracked or placed frame) as the next frame's photometric reference."""
         if self.cfg.photometric_weight > 0:
-            self.reference = PhotometricReference(frame.rgb, frame.depth, frame.intrinsics, pose)
+            known, self._grey = self._grey, None
+            image = known[1] if known is not None and known[0] == frame.index else None
+            self.reference = PhotometricReference(frame.rgb, frame.depth, frame.intrinsics, pose, image=image)
 
     def record_fitness(self, fitness: float) -> None:
         """Add a well-tracked frame's fitness to the noise floor (beyond ``noise_floor_frames`` the oldest leaves)."""
@@ -148,7 +152,8 @@ class Tracker:
             points = FramePoints(frame.depth, frame.intrinsics, self.point_filter)
             photometric = None
             if self.reference is not None and cfg.photometric_weight > 0:
-                values = points.values(grey(frame.rgb), cfg.check_stride, 0).astype(np.float64)
+                self._grey = (frame.index, grey(frame.rgb))
+                values = points.values(self._grey[1], cfg.check_stride, 0).astype(np.float64)
                 photometric = Photometric(self.reference, values, cfg.photometric_weight)
             check = Check(points.sample(cfg.check_stride, 0), self.point_filter, photometric)
         if len(check.points) == 0:
