@@ -12,7 +12,9 @@ every observed voxel kept). Then every run and the reference read a copy of the 
 stops at ``--max-depth`` (6 m: where both systems cut), so the reference holds what the systems could
 fuse and the culling keeps what they saw. Prints wall time per frame (taichi-remix: from the first frame
 to the end of the final mapping pass, i.e. before meshing; Open3D: its per-frame total), the ratio to
-Open3D at its defaults, ATE, the mesh's accuracy, completion and F1 at 5 cm, and peak memory.
+Open3D at its defaults, ATE, the mesh's accuracy, completion and F1 at 5 cm, and peak memory. Our wall time
+includes reading the frames (a thread decodes them beside the run), Open3D's per-frame total does not, so
+a last line gives Open3D's loop with its frames read from disk, and our ratios to that.
 
     python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
     python bench/online.py --frames 60 --width 320 --height 240 --presets lite
@@ -126,7 +128,7 @@ def main() -> None:
     config = dataset_config_for(detect_layout(seq), Path(seq)) or "full"  # Open3D at our voxel size
     # Open3D keeps voxels of weight > 3 (its default), none of a model of 3 frames: short ones keep all
     o3d_weight = 3.0 if args.frames > 10 else 0.5
-    rows, o3d_ms = [], None
+    rows, o3d_ms, o3d_loop_ms, ours = [], None, None, {}
     for label, trunc in ((f"Open3D tr {OPEN3D_TRUNC:g}", OPEN3D_TRUNC), ("Open3D tr ours", 0.0)):
         o3d_dir = out / ("open3d" if trunc else "open3d-our-trunc")
         o3d_dir.mkdir(exist_ok=True)
@@ -134,6 +136,7 @@ def main() -> None:
         ms = o3d["total_ms"]["mean"] if o3d["total_ms"]["n"] else float(np.mean(o3d["per_frame_total_ms"]))
         rows.append(_row(label, ms, _evaluate(o3d_dir, seq, reference, env), o3d["peak_rss_mib"], o3d_ms))
         o3d_ms = o3d_ms or ms  # the headline: Open3D at its own default truncation
+        o3d_loop_ms = o3d_loop_ms or 1e3 * o3d["loop_s"] / o3d["frames"]
 
     for preset in args.presets:
         folder = out / preset
@@ -144,6 +147,7 @@ def main() -> None:
         run = metrics["run"]
         ms = 1e3 * run["wall_s"] / run["frames"]
         rows.append(_row(f"taichi {preset}", ms, metrics, run["peak_rss_mib"], o3d_ms))
+        ours[preset] = ms
 
     against = (f"a TSDF fused at the reference poses ({reference}; depth cut at {args.max_depth:g} m)"
                if reference else "gt_mesh.ply")
@@ -152,6 +156,10 @@ def main() -> None:
     print(f"{'system':14s} {'ms/frame':>10s} {'ratio':>6s} {'ATE cm':>7s} {'acc cm':>8s} {'comp cm':>9s} "
           f"{'F1':>6s} {'RSS MiB':>9s}")
     print("\n".join(rows))
+    # taichi-remix's wall time includes reading the frames (a thread decodes them beside the run); Open3D's
+    # per-frame total above does not: its loop with the frames read from disk, for the same measure
+    print(f"Open3D tr {OPEN3D_TRUNC:g} with its frames read in the loop: {o3d_loop_ms:.0f} ms/frame; ratio to it: "
+          + ", ".join(f"{preset} {ms / o3d_loop_ms:.2f}" for preset, ms in ours.items()))
     print(f"run folders: {out}")
 
 

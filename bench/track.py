@@ -110,6 +110,7 @@ def run_open3d(args, cfg, seq) -> dict:
     rss_start = rss_mib()
     stamps, poses, track, total, fitness = [], [], [], [], []
     failures, errors = 0, []
+    loop_start = time.perf_counter()
     for i, frame in enumerate(seq):
         depth = o3d.t.geometry.Image(o3c.Tensor(np.round(frame.depth * DEPTH_SCALE).astype(np.uint16)))
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.rgb)))
@@ -144,6 +145,7 @@ def run_open3d(args, cfg, seq) -> dict:
         stamps.append(frame.timestamp)
         poses.append(pose.copy())
         progress("Open3D", i, len(seq), track[-1] if track else 0.0)
+    loop_s = time.perf_counter() - loop_start  # with the frames read from disk, as taichi-remix's wall time
     if args.mesh:  # the model's mesh, for bench/online.py's evaluation (not timed)
         import trimesh
 
@@ -158,7 +160,7 @@ def run_open3d(args, cfg, seq) -> dict:
     return {"stamps": stamps, "poses": np.array(poses), "track_ms": track, "total_ms": total,
             "failures": failures, "errors": errors, "rss_start_mib": rss_start,
             "fitness_median": float(np.median(fitness)) if fitness else None,
-            "blocks": int(model.get_hashmap().size())}
+            "blocks": int(model.get_hashmap().size()), "loop_s": loop_s}
 
 
 def worker(args) -> None:
