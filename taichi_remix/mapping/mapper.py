@@ -97,11 +97,5 @@ class Mapper(OptimiserState):
         self.history.append((self.step_ms[-1], self.last))
         return self.last
 
-    def warmup(self, iterations: int, current_frame=None) -> dict[str, float]:
-        """``iterations`` steps (on the first frame: the database then holds only it)."""
-        for _ in range(iterations):
-            self.step(current_frame)
-        return self.last
-
     def _new_optimizer(self) -> torch.optim.Adam:
         return adam(self.field.network.parameters(), self.cfg.lr, tuple(self.cfg.betas))
