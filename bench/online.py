@@ -14,7 +14,8 @@ fuse and the culling keeps what they saw. Prints wall time per frame (taichi-rem
 to the end of the final mapping pass, i.e. before meshing; Open3D: its per-frame total), the ratio to
 Open3D at its defaults, ATE, the mesh's accuracy, completion and F1 at 5 cm, and peak memory. Our wall time
 includes reading the frames (a thread decodes them beside the run), Open3D's per-frame total does not, so
-a last line gives Open3D's loop with its frames read from disk, and our ratios to that.
+a last line gives Open3D's loop with its frames read from disk (by our reader, then converted to Open3D
+images: about 1 ms a 640x480 frame that Open3D's own reader would not spend), and our ratios to that.
 
     python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
     python bench/online.py --frames 60 --width 320 --height 240 --presets lite
