@@ -56,27 +56,35 @@ def _corner_weight(c: ti.template(), f):
 
 @functools.cache
 def _kernels(levels: int, features: int):
-    """(forward, backward to the table, backward to the points) for tables [levels, T, features]."""
+    """(forward, backward to the table, backward to the points) for tables [levels, T, features].
+
+    Tables, features and their gradients are read as arrays of ``features``-vectors (a table [L, T, F] as
+    [L, T] vectors, features [N, L * F] as [N, L]): a corner's features are one load or store, not F.
+    On a lite step's 65k points the forward and both backwards took a fifth less time (74-88 against 60-71
+    ms: medians of 25 alternating rounds in one process, two runs), with bit-identical features and
+    gradients."""
+    vec = ti.types.vector(features, ti.f32)
+    tables = ti.types.ndarray(dtype=vec, ndim=2)
+
+    @ti.func
+    def _row(acc: ti.template(), c: ti.template()):
+        """Row ``c`` of the [8, features] accumulator as a vector."""
+        return vec([acc[c, k] for k in ti.static(range(features))])
 
     @ti.kernel
-    def forward(points: ti.types.ndarray(), table: ti.types.ndarray(), inv_cells: ti.types.ndarray(),
-                out: ti.types.ndarray()):
+    def forward(points: ti.types.ndarray(), table: tables, inv_cells: ti.types.ndarray(), out: tables):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
         for i in range(points.shape[0]):  # a point's row of features at once
             for level in range(levels):  # not unrolled: 16 unrolled levels took 20 s to compile
                 cell, f = _cell(points, i, inv_cells[level])
-                acc = ti.Vector.zero(ti.f32, features)
+                acc = vec(0.0)
                 for c in ti.static(range(8)):
-                    s = _slot(c, cell, mask)
-                    w = _corner_weight(c, f)
-                    for k in ti.static(range(features)):
-                        acc[k] += w * table[level, s, k]
-                for k in ti.static(range(features)):
-                    out[i, level * features + k] = acc[k]
+                    acc += _corner_weight(c, f) * table[level, _slot(c, cell, mask)]
+                out[i, level] = acc
 
     @ti.kernel
-    def backward_table(points: ti.types.ndarray(), grad_out: ti.types.ndarray(), inv_cells: ti.types.ndarray(),
-                       grad_table: ti.types.ndarray()):
+    def backward_table(points: ti.types.ndarray(), grad_out: tables, inv_cells: ti.types.ndarray(),
+                       grad_table: tables):
         # One thread per level table, so no atomics; the samples of a ray come one after another and
         # mostly share their cell on all but the finest levels, so the gradients of a run of points in one
         # cell are summed in registers and written once (half the time of a write per point).
@@ -92,34 +100,31 @@ def _kernels(levels: int, features: int):
                 if started and (cell != run).any():
                     for c in ti.static(range(8)):
                         s = _slot(c, run, mask)
-                        for k in ti.static(range(features)):
-                            grad_table[level, s, k] = grad_table[level, s, k] + acc[c, k]
+                        grad_table[level, s] = grad_table[level, s] + _row(acc, c)  # not +=: an atomic
                     acc = ti.Matrix.zero(ti.f32, 8, features)
                 run = cell
                 started = 1
+                g = grad_out[i, level]
                 for c in ti.static(range(8)):
                     w = _corner_weight(c, f)
                     for k in ti.static(range(features)):
-                        acc[c, k] += w * grad_out[i, level * features + k]
+                        acc[c, k] += w * g[k]
             if started:
                 for c in ti.static(range(8)):
                     s = _slot(c, run, mask)
-                    for k in ti.static(range(features)):
-                        grad_table[level, s, k] = grad_table[level, s, k] + acc[c, k]
+                    grad_table[level, s] = grad_table[level, s] + _row(acc, c)
 
     @ti.kernel
-    def backward_points(points: ti.types.ndarray(), table: ti.types.ndarray(), grad_out: ti.types.ndarray(),
+    def backward_points(points: ti.types.ndarray(), table: tables, grad_out: tables,
                         inv_cells: ti.types.ndarray(), grad_points: ti.types.ndarray()):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
         for i in range(points.shape[0]):
             g = ti.Vector.zero(ti.f32, 3)
             for level in range(levels):
                 cell, f = _cell(points, i, inv_cells[level])
+                grad = grad_out[i, level]
                 for c in ti.static(range(8)):
-                    s = _slot(c, cell, mask)
-                    dot = 0.0
-                    for k in ti.static(range(features)):
-                        dot += table[level, s, k] * grad_out[i, level * features + k]
+                    dot = table[level, _slot(c, cell, mask)].dot(grad)
                     for a in ti.static(range(3)):  # d weight / d fraction along axis a
                         d = 1.0
                         for b in ti.static(range(3)):
@@ -142,10 +147,12 @@ class TaichiHashInterp(torch.autograd.Function):
         points = points.detach().float().contiguous()
         inv = torch.tensor(inv_cells, dtype=torch.float32)
         ctx.save_for_backward(points, table, inv)
-        out = points.new_empty(points.shape[0], table.shape[0] * table.shape[2])
+        levels, features = table.shape[0], table.shape[2]
+        out = points.new_empty(points.shape[0], levels * features)
         if points.shape[0]:
             with section("hash grid"), TAICHI_LOCK:
-                _kernels(table.shape[0], table.shape[2])[0](points, table.detach().contiguous(), inv, out)
+                _kernels(levels, features)[0](points, table.detach().contiguous(), inv,
+                                              out.view(-1, levels, features))
         return out
 
     @staticmethod
@@ -153,8 +160,9 @@ class TaichiHashInterp(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor):  # type: ignore[override]
         points, table, inv = ctx.saved_tensors
         need_points, need_table = ctx.needs_input_grad[:2]
-        grad_out = grad_out.float().contiguous()
-        _, backward_table, backward_points = _kernels(table.shape[0], table.shape[2])
+        levels, features = table.shape[0], table.shape[2]
+        grad_out = grad_out.float().contiguous().view(-1, levels, features)
+        _, backward_table, backward_points = _kernels(levels, features)
         grad_table = torch.zeros_like(table) if need_table else None
         grad_points = torch.zeros_like(points) if need_points else None
         if points.shape[0]:
