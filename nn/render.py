@@ -88,10 +88,17 @@ def render_weights(tsdf: Tensor, z: Tensor, trunc: float) -> Tensor:
     """
     x = tsdf / trunc
     log_w = -torch.nn.functional.softplus(-x) - torch.nn.functional.softplus(x)
+    return torch.softmax(log_w.masked_fill(~rendered_samples(tsdf, z, trunc), float("-inf")), -1)
+
+
+def rendered_samples(tsdf: Tensor, z: Tensor, trunc: float) -> Tensor:
+    """[R, S] bool: the samples `render_weights` keeps (before ``z_0 + trunc``, ``z_0`` the last sample in
+    front of the first positive-to-negative crossing; every sample of a ray that never crosses).
+
+    Only the values up to a ray's first crossing decide its row (a prefix that holds a crossing settles it)."""
     crossing = (tsdf[:, :-1] > 0) & (tsdf[:, 1:] <= 0)
     first = crossing.to(torch.uint8).argmax(1, keepdim=True)
-    keep = (z < z.gather(1, first) + trunc) | ~crossing.any(1, keepdim=True)
-    return torch.softmax(log_w.masked_fill(~keep, float("-inf")), -1)
+    return (z < z.gather(1, first) + trunc) | ~crossing.any(1, keepdim=True)
 
 
 def composite(weights: Tensor, rgb: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:

@@ -142,3 +142,48 @@ def test_fit_residual_field_to_analytic_scene(one_thread):
     out = field(points, coarse_tsdf, coarse_rgb)
     (out.tsdf.sum() + out.rgb.sum()).backward()
     assert torch.isfinite(points.grad).all() and (points.grad.abs().sum(1) > 0).all()
+
+
+def test_a_step_queries_only_the_samples_its_losses_read_with_the_losses_and_gradients_of_all():
+    """`render_rays` with the observed depth leaves out the samples behind the surface that no loss reads;
+    losses and gradients (network and ray origins, as BA moves them) match querying every sample."""
+    from taichi_remix.nn.mapper import render_rays
+
+    torch.manual_seed(0)
+    field = ResidualField(torch.tensor([-1.2, -1.2, -2.2]), torch.tensor([1.2, 1.2, 1.2]), hash_levels=8,
+                          hash_log2_table_size=12)
+    with torch.no_grad():  # residuals that respond to the hash features (a new field's start at zero)
+        for mlp in (field.sdf.mlp, field.color.mlp):
+            mlp[-1].weight.normal_(0.0, 0.3)
+        field.grid.table.normal_(0.0, 0.1)
+    gen = torch.Generator().manual_seed(1)
+    directions, depth, colour = _rays(96, gen)
+    depth[::16] = 0.0  # no depth: only the rendering reads these rays
+    depth[1::16] -= 0.4  # observed well in front of the field's surface: its crossing lies past the band
+    z = sample_depths(depth, 16, 8, 0.15, 0.5, 3.5, generator=gen)
+    queried = []
+
+    def mixed(p):
+        queried.append(p.shape[0])
+        out = field(p, *_coarse(p.detach()))
+        return out.tsdf, out.rgb
+
+    def run(observed):
+        field.zero_grad()
+        origins = ORIGIN.expand(len(depth), 3).clone().requires_grad_()
+        color, rendered, tsdf = render_rays(mixed, origins, directions, z, TR, observed)
+        terms = total_loss(color, rendered, tsdf, z, colour, depth, TR)
+        terms["total"].backward()
+        grads = [p.grad.clone() for p in field.parameters()] + [origins.grad]
+        return {k: v.item() for k, v in terms.items()}, grads
+
+    every, every_grads = run(None)
+    assert queried == [z.numel()]
+    queried.clear()
+    pruned, pruned_grads = run(depth)
+    print(f"{z.numel()} samples; queried: {queried} (band and free space, unsettled rays, behind the band)")
+    assert len(queried) == 3 and queried[0] + queried[2] < 0.85 * z.numel()
+    assert pruned == pytest.approx(every, rel=1e-5, abs=1e-9)
+    for a, b in zip(pruned_grads, every_grads):
+        assert b.abs().max() > 0
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7)
