@@ -259,9 +259,25 @@ class OneBlob(torch.nn.Module):
             [N, 3 * bins], the x bins first, then y, then z.
         """
         u = ((points - self.bound_min) / (self.bound_max - self.bound_min)).clamp(0, 1)
-        z = (u[..., None] - self.centres) * self.bins
-        if z.requires_grad:  # bundle adjustment moves the points: the graph keeps z
-            return torch.exp(-0.5 * z.square()).flatten(-2)
-        # In place, the same operations: on a mapping step's 65k points the fresh [N, 3, bins] temporaries
-        # cost 4x the arithmetic (7.2 -> 1.5 ms on 2 threads).
-        return z.square_().mul_(-0.5).exp_().flatten(-2)
+        return _Blob.apply(u, self.centres, self.bins).flatten(-2)
+
+
+class _Blob(torch.autograd.Function):
+    """``exp(-0.5 z**2)`` [N, 3, bins] with ``z = (u - centres) * bins``, for u [N, 3]: computed in place,
+    with a fused backward (bundle adjustment moves the points). On a mapping step's 65k points fresh
+    [N, 3, bins] temporaries cost 4x the arithmetic (7.2 -> 1.5 ms on 2 threads); autograd's graph of the
+    same expression spent 19 ms of a 145 ms full BA step on its products."""
+
+    @staticmethod
+    def forward(ctx, u: Tensor, centres: Tensor, bins: int) -> Tensor:  # type: ignore[override]
+        out = (u[..., None] - centres).mul_(bins).square_().mul_(-0.5).exp_()
+        ctx.save_for_backward(u, centres, out)
+        ctx.bins = bins
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:  # type: ignore[override]
+        u, centres, out = ctx.saved_tensors
+        z = (u[..., None] - centres).mul_(ctx.bins)
+        return (grad * out).mul_(z).sum(-1).mul_(-ctx.bins), None, None

@@ -194,3 +194,20 @@ def test_oneblob_in_place_path_equals_the_differentiable_one():
     assert graph.requires_grad and not plain.requires_grad
     assert torch.equal(plain, graph.detach())
     assert torch.equal(points, before)
+
+
+def test_oneblob_gradient_is_that_of_its_formula():
+    """The fused backward equals autograd's through exp(-0.5 ((clamp(u, 0, 1) - c) * bins)^2), points
+    outside the box included (zero there)."""
+    lo, hi = torch.tensor([-3.0, -2.0, -1.0]), torch.tensor([3.0, 2.0, 5.0])
+    blob = OneBlob(lo, hi, bins=16)
+    points = torch.rand(400, 3, generator=torch.Generator().manual_seed(1)) * 8 - 4
+    upstream = torch.randn(400, 48, generator=torch.Generator().manual_seed(2))
+    fused = points.clone().requires_grad_(True)
+    (blob(fused) * upstream).sum().backward()
+    formula = points.clone().requires_grad_(True)
+    u = ((formula - lo) / (hi - lo)).clamp(0, 1)
+    ref = torch.exp(-0.5 * ((u[..., None] - blob.centres) * 16).square()).flatten(-2)
+    (ref * upstream).sum().backward()
+    assert (fused.grad == 0).any() and (fused.grad != 0).any()
+    torch.testing.assert_close(fused.grad, formula.grad, rtol=1e-5, atol=1e-6)
