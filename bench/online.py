@@ -21,6 +21,7 @@ images: about 1 ms a 640x480 frame that Open3D's own reader would not spend), an
     python bench/online.py --frames 60 --width 320 --height 240 --presets lite
     python bench/online.py --seq ../shared/data/3dmatch_seq01_nvblox --frames 3 --presets lite
     python bench/online.py --presets lite --set mapping.final_iterations=50    # a config variant
+    python bench/online.py --rounds 3          # then two more timing rounds, and the median ratios
 
 On a short sequence the warm-up (100 steps in lite, 200 in full) and the final pass (100 steps) dominate
 taichi-remix's time per frame; they are paid once per run.
@@ -108,6 +109,10 @@ def main() -> None:
                          "one) or a TSDF fused at the reference poses (fused; auto without gt_mesh.ply)")
     ap.add_argument("--max-depth", type=float, default=6.0,
                     help="with a fused reference: depth cut-off of the sequence copy all systems read (metres)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="timing rounds: after the scored one, Open3D (at its defaults) and each preset run again "
+                         "in turn, unscored, and each round's ratios and their medians are printed (a shared "
+                         "machine's speed drifts between runs)")
     args = ap.parse_args()
     require_open3d()
 
@@ -134,21 +139,30 @@ def main() -> None:
         o3d_dir = out / ("open3d" if trunc else "open3d-our-trunc")
         o3d_dir.mkdir(exist_ok=True)
         o3d = _open3d(seq, args, config, o3d_dir, o3d_weight, trunc, env)
-        ms = o3d["total_ms"]["mean"] if o3d["total_ms"]["n"] else float(np.mean(o3d["per_frame_total_ms"]))
+        ms = _open3d_ms(o3d)
         rows.append(_row(label, ms, _evaluate(o3d_dir, seq, reference, env), o3d["peak_rss_mib"], o3d_ms))
         o3d_ms = o3d_ms or ms  # the headline: Open3D at its own default truncation
         o3d_loop_ms = o3d_loop_ms or 1e3 * o3d["loop_s"] / o3d["frames"]
 
     for preset in args.presets:
         folder = out / preset
-        _run([sys.executable, "-m", "taichi_remix", "--threads", str(args.threads), "fuse", seq, "--out", str(folder),
-              "--preset", preset, "--no-eval", "--max-frames", str(args.frames), "--force",
-              *(item for o in args.set for item in ("--set", o))], env)
+        _fuse(seq, args, preset, folder, env)
         metrics = _evaluate(folder, seq, reference, env)  # keeps the run entry fuse wrote: wall time, frames, memory
         run = metrics["run"]
         ms = 1e3 * run["wall_s"] / run["frames"]
         rows.append(_row(f"taichi {preset}", ms, metrics, run["peak_rss_mib"], o3d_ms))
         ours[preset] = ms
+
+    rounds = {"Open3D": [o3d_ms], **{preset: [ms] for preset, ms in ours.items()}}
+    for r in range(1, args.rounds):
+        o3d_dir = out / f"round{r}" / "open3d"
+        o3d_dir.mkdir(parents=True)
+        rounds["Open3D"].append(_open3d_ms(_open3d(seq, args, config, o3d_dir, o3d_weight, OPEN3D_TRUNC, env)))
+        for preset in args.presets:
+            folder = out / f"round{r}" / preset
+            _fuse(seq, args, preset, folder, env)
+            run = json.loads((folder / "metrics.json").read_text())["run"]
+            rounds[preset].append(1e3 * run["wall_s"] / run["frames"])
 
     against = (f"a TSDF fused at the reference poses ({reference}; depth cut at {args.max_depth:g} m)"
                if reference else "gt_mesh.ply")
@@ -161,7 +175,27 @@ def main() -> None:
     # per-frame total above does not: its loop with the frames read from disk, for the same measure
     print(f"Open3D tr {OPEN3D_TRUNC:g} with its frames read in the loop: {o3d_loop_ms:.0f} ms/frame; ratio to it: "
           + ", ".join(f"{preset} {ms / o3d_loop_ms:.2f}" for preset, ms in ours.items()))
+    if args.rounds > 1:
+        print(f"{args.rounds} timing rounds (Open3D tr {OPEN3D_TRUNC:g}, then each preset, in turn), ms/frame: Open3D "
+              + " ".join(f"{ms:.0f}" for ms in rounds["Open3D"]))
+        for preset in args.presets:
+            ratios = [ms / ref for ms, ref in zip(rounds[preset], rounds["Open3D"])]
+            print(f"  {preset}: " + " ".join(f"{ms:.0f}" for ms in rounds[preset]) + "; ratios "
+                  + " ".join(f"{q:.2f}" for q in ratios) + f"; median {float(np.median(ratios)):.2f}")
     print(f"run folders: {out}")
+
+
+def _open3d_ms(o3d: dict) -> float:
+    """Open3D's mean per-frame total (ms) from ``bench/track.py``'s summary."""
+    return o3d["total_ms"]["mean"] if o3d["total_ms"]["n"] else float(np.mean(o3d["per_frame_total_ms"]))
+
+
+def _fuse(seq: str, args, preset: str, folder: Path, env: dict) -> None:
+    """``taichi-remix fuse --preset P --no-eval`` of the bench's frames into ``folder`` (its metrics.json holds
+    the run's wall time)."""
+    _run([sys.executable, "-m", "taichi_remix", "--threads", str(args.threads), "fuse", seq, "--out", str(folder),
+          "--preset", preset, "--no-eval", "--max-frames", str(args.frames), "--force",
+          *(item for o in args.set for item in ("--set", o))], env)
 
 
 if __name__ == "__main__":
