@@ -11,7 +11,8 @@ import torch
 from torch import Tensor
 
 from .losses import total_loss
-from .render import composite, ray_points, render_weights, rendered_samples, sample_depths, valid_depth
+from .render import (composite, crossings, ray_points, render_weights, rendered_samples, sample_depths,
+                     valid_depth)
 
 Field = Callable[[Tensor], tuple[Tensor, Tensor]]
 
@@ -60,8 +61,7 @@ def _loss_samples(field: Field, points: Tensor, z: Tensor, depth: Tensor, trunc:
     prefix = valid_depth(depth)[:, None] & (z < depth[:, None] + trunc)
     if prefix.any():
         query(prefix)
-    crossing = (tsdf[:, :-1] > 0) & (tsdf[:, 1:] <= 0)
-    unsettled = ~prefix & ~(crossing & prefix[:, 1:]).any(1, keepdim=True)
+    unsettled = ~prefix & ~(crossings(tsdf) & prefix[:, 1:]).any(1, keepdim=True)
     if unsettled.any():
         with torch.no_grad():
             t, _ = field(points[unsettled])

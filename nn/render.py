@@ -96,9 +96,14 @@ def rendered_samples(tsdf: Tensor, z: Tensor, trunc: float) -> Tensor:
     front of the first positive-to-negative crossing; every sample of a ray that never crosses).
 
     Only the values up to a ray's first crossing decide its row (a prefix that holds a crossing settles it)."""
-    crossing = (tsdf[:, :-1] > 0) & (tsdf[:, 1:] <= 0)
+    crossing = crossings(tsdf)
     first = crossing.to(torch.uint8).argmax(1, keepdim=True)
     return (z < z.gather(1, first) + trunc) | ~crossing.any(1, keepdim=True)
+
+
+def crossings(tsdf: Tensor) -> Tensor:
+    """[R, S - 1] bool: where a ray's TSDF [R, S] goes from positive to non-positive between two samples."""
+    return (tsdf[:, :-1] > 0) & (tsdf[:, 1:] <= 0)
 
 
 def composite(weights: Tensor, rgb: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
