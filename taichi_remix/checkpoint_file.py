@@ -51,7 +51,7 @@ CHECKPOINT_GLOBALS = frozenset({
     "taichi_remix.tracking.photometric.PhotometricReference", "taichi_remix.tracking.points.PointFilter",
     "taichi_remix.tracking.tracker.Tracker", "taichi_remix.volume.coarse.CoarseGrid",
     "taichi_remix.volume.coarse._StoredFrame", "taichi_remix.volume.moving.MovingVolume",
-    "taichi_remix.volume.sparse.BlockData", "taichi_remix.volume.sparse.SparseVolume",
+    "taichi_remix.volume.blocks.BlockData", "taichi_remix.volume.sparse.SparseVolume",
 })
 """Module-qualified names of every type (and the one function, the hash grid's lookup) a checkpoint may name."""
 

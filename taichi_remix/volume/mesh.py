@@ -21,7 +21,8 @@ import numpy as np
 from skimage.measure import marching_cubes
 
 from .layout import BLOCK
-from .sparse import BlockData, SparseVolume
+from .blocks import BlockData
+from .sparse import SparseVolume
 
 CHUNK_BLOCKS = 16
 SATURATED = 0.999

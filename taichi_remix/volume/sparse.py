@@ -13,6 +13,7 @@ import numpy as np
 import taichi as ti
 
 from ..errors import UserError
+from .blocks import BlockData, export_blocks, write_blocks
 from .code_pool import TABLE_MAX_RING
 from .layout import BLOCK, BLOCK_VOXELS, encode_tsdf, ring_size_for
 from .storage import VolumeStorage, reuse
@@ -69,22 +70,6 @@ def _depth_at(depth: ti.template(), uf, vf, u, v, band):
             b = vf - v0
             d = (1 - b) * ((1 - a) * d00 + a * d01) + b * ((1 - a) * d10 + a * d11)
     return d
-
-
-@dataclass(frozen=True)
-class BlockData:
-    """A copy of a volume's allocated blocks in numpy (for meshes, checkpoints and comparisons)."""
-
-    coords: np.ndarray
-    """[B, 3] int32 world block coordinates (voxel ``coords * 8 + (i, j, k)``), sorted."""
-    tsdf: np.ndarray
-    """[B, 8, 8, 8] float32."""
-    weight: np.ndarray
-    """[B, 8, 8, 8] float32 (0 = unobserved)."""
-    color: np.ndarray | None
-    """[B, 8, 8, 8, 3] float32 in [0, 1], or None for a geometry-only volume."""
-    color_weight: np.ndarray | None = None
-    """[B, 8, 8, 8] float32 weights of the colour average (0: no colour observed), or None."""
 
 
 @dataclass(frozen=True)
@@ -382,68 +367,9 @@ class SparseVolume:
         n = int(self._count_blocks())
         return MemoryUse(n, n * BLOCK_VOXELS * self._voxel_bytes)
 
-    @ti.kernel
-    def _list_blocks(self, coords: ti.types.ndarray()) -> ti.i32:
-        n = 0
-        for b in ti.grouped(self.fields.block_snode):
-            k = ti.atomic_add(n, 1)
-            if k < coords.shape[0]:
-                world = self.window_block(b)
-                for a in ti.static(range(3)):
-                    coords[k, a] = world[a]
-        return n
-
-    @ti.kernel
-    def _copy_blocks(self, coords: ti.types.ndarray(), tsdf: ti.types.ndarray(), weight: ti.types.ndarray(),
-                     color: ti.types.ndarray(), color_weight: ti.types.ndarray(), raw: ti.i32):
-        for k, i, j, l in ti.ndrange(coords.shape[0], BLOCK, BLOCK, BLOCK):
-            voxel = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]]) * BLOCK + ti.Vector([i, j, l])
-            s = self.slot(voxel)
-            w = self.fields.weight[s]
-            tsdf[k, i, j, l] = self.fields.tsdf[s] if w > 0 or raw else 1.0  # unobserved reads as free space
-            weight[k, i, j, l] = w
-            if ti.static(self.with_color):
-                for a in ti.static(range(3)):
-                    color[k, i, j, l, a] = self.fields.color[s][a]
-                color_weight[k, i, j, l] = self.fields.color_weight[s]
-
-    @ti.kernel
-    def _write_blocks(self, coords: ti.types.ndarray(), tsdf: ti.types.ndarray(), weight: ti.types.ndarray(),
-                      color: ti.types.ndarray(), color_weight: ti.types.ndarray(), frame_id: ti.i32):
-        for k, i, j, l in ti.ndrange(coords.shape[0], BLOCK, BLOCK, BLOCK):
-            voxel = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]]) * BLOCK + ti.Vector([i, j, l])
-            s = self.slot(voxel)  # writing allocates the block
-            if i == 0 and j == 0 and l == 0:
-                self.fields.stamp[s // BLOCK] = frame_id  # stamped: a restored block is not counted as new
-            self.fields.tsdf[s] = tsdf[k, i, j, l]
-            self.fields.weight[s] = weight[k, i, j, l]
-            if ti.static(self.nearest_codes):
-                self._set_code(s, encode_tsdf(tsdf[k, i, j, l], weight[k, i, j, l]))
-            if ti.static(self.with_color):
-                for a in ti.static(range(3)):
-                    self.fields.color[s][a] = color[k, i, j, l, a]
-                self.fields.color_weight[s] = color_weight[k, i, j, l]
-
     def export_blocks(self, raw: bool = False) -> BlockData:
-        """Copy every allocated block to numpy, sorted by world block coordinate.
-
-        Args:
-            raw: copy the stored values exactly, colour weights included (for checkpoints); otherwise
-                unobserved voxels read as free space (TSDF 1).
-        """
-        n = int(self._count_blocks())
-        coords = np.zeros((n, 3), np.int32)
-        if n:
-            self._list_blocks(coords)
-        coords = coords[np.lexsort(coords.T[::-1])]
-        tsdf = np.zeros((n, BLOCK, BLOCK, BLOCK), np.float32)
-        weight = np.zeros_like(tsdf)
-        shape = (n if self.with_color else 1, BLOCK, BLOCK, BLOCK)
-        color, color_weight = np.zeros((*shape, 3), np.float32), np.zeros(shape, np.float32)
-        if n:
-            self._copy_blocks(coords, tsdf, weight, color, color_weight, int(raw))
-        return BlockData(coords, tsdf, weight, color if self.with_color else None,
-                         color_weight if self.with_color else None)
+        """Every allocated block in numpy, sorted by world block coordinate (:func:`.blocks.export_blocks`)."""
+        return export_blocks(self, raw)
 
     # ----- checkpoints ------------------------------------------------------------------------------
     def _init_args(self) -> tuple:
@@ -461,21 +387,8 @@ class SparseVolume:
         self.__init__(*state["init"])
         self.set_window_lo(state["window_lo"])
         self._frame_id = state["frame_id"]
-        b = state["blocks"]
-        if len(b.coords) and self.code_pool is not None:
-            self._set_touched(b.coords)
-            self.code_pool.assign(self._touched, len(b.coords))
-        if len(b.coords):
-            dummy = np.zeros((1, BLOCK, BLOCK, BLOCK), np.float32)
-            color = b.color if b.color is not None else np.zeros((1, BLOCK, BLOCK, BLOCK, 3), np.float32)
-            self._write_blocks(b.coords, b.tsdf, b.weight, color, b.color_weight if b.color_weight is not None
-                               else dummy, max(self._frame_id, 1))
-        self._allocated = len(b.coords)
-
-    @ti.kernel
-    def _set_touched(self, coords: ti.types.ndarray()):
-        for k in range(coords.shape[0]):
-            self._touched[k] = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]])
+        write_blocks(self, state["blocks"], max(self._frame_id, 1))
+        self._allocated = len(state["blocks"].coords)
 
     def clear(self) -> None:
         """Free every block."""
