@@ -1,11 +1,12 @@
 """A sparse volume's blocks as numpy arrays, out (meshes, checkpoints, comparisons) and back in (a restored
 checkpoint): kernels over any :class:`~.sparse.SparseVolume` passed as a template."""
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
 import taichi as ti
+import torch
 
 from .layout import BLOCK, encode_tsdf
 
@@ -27,6 +28,16 @@ class BlockData:
     """[B, 8, 8, 8, 3] float32 in [0, 1], or None for a geometry-only volume."""
     color_weight: np.ndarray | None = None
     """[B, 8, 8, 8] float32 weights of the colour average (0: no colour observed), or None."""
+
+    def __getstate__(self) -> dict:
+        """The arrays as tensors sharing their memory: ``torch.save`` writes a tensor's bytes straight to its
+        file, where a numpy array is first copied into the pickle (a lite run's 221 MB checkpoint took
+        1.6-2.4 s to write with its blocks as arrays, 0.75-0.8 s as tensors)."""
+        return {f.name: None if (v := getattr(self, f.name)) is None else torch.from_numpy(v) for f in fields(self)}
+
+    def __setstate__(self, state: dict) -> None:
+        for name, value in state.items():
+            object.__setattr__(self, name, None if value is None else value.numpy())
 
 
 @ti.kernel
