@@ -19,13 +19,65 @@ from .errors import UserError, detail, notice
 
 ARCHES = ("auto", "cpu", "cuda")
 
-TAICHI_LOCK = threading.RLock()
-"""Held around Taichi work when two threads share the runtime (tracking and the mapping worker).
+class TaichiLock:
+    """A reentrant lock around Taichi work that two threads share, whose holder can hand it over at a
+    safe point (:meth:`handover`).
 
-Taichi 1.7.4 is not thread-safe, and its kernel launches hold the GIL for the kernel's duration (a
-30 M-iteration kernel starves a Python thread beside it: 1.5 % of its rate), so the worker gains
-nothing from running Taichi beside the tracker; it overlaps with tracking in torch's GIL-free ops.
-"""
+    Taichi 1.7.4 is not thread-safe, and its kernel launches hold the GIL for the kernel's duration (a
+    30 M-iteration kernel starves a Python thread beside it: 1.5 % of its rate), so the worker gains
+    nothing from running Taichi beside the tracker; it overlaps with tracking in torch's GIL-free ops.
+    The tracking thread holds the lock for a whole frame and hands it over between its search
+    iterations and before fusion: a mapping step needs it about ten times (hash grid, coarse queries),
+    and each of those waited for the end of a frame. On the 300-frame 640x480 room with the full preset
+    (mapping beside tracking most of the run) that took the run from 1.27 to 1.36 and from 1.37 to 1.42
+    frames/s in two alternating pairs (mapping steps beside tracking 364 -> 344 ms).
+    """
+
+    def __init__(self):
+        self._lock = threading.RLock()
+        self._depth = 0
+        """How many times the owner holds it (changed only by the owner)."""
+        self._cond = threading.Condition()
+        self._waiting = 0
+        self._taken = 0
+        """Acquisitions by threads that had to wait for it."""
+
+    def __enter__(self) -> "TaichiLock":
+        if not self._lock.acquire(blocking=False):
+            with self._cond:
+                self._waiting += 1
+            self._lock.acquire()
+            with self._cond:
+                self._waiting -= 1
+                self._taken += 1
+                self._cond.notify_all()
+        self._depth += 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._depth -= 1
+        self._lock.release()
+
+    def handover(self, timeout: float = 0.05) -> None:
+        """Called by a thread that holds the lock once, at a point where another thread's Taichi work may
+        run: when a thread waits for the lock, let it take the lock (for at most ``timeout`` seconds of
+        waiting for it to do so), then take it back."""
+        with self._cond:
+            if not self._waiting or self._depth != 1 or not self._lock._is_owned():
+                return
+            seen = self._taken
+        self._depth = 0
+        self._lock.release()
+        try:
+            with self._cond:
+                self._cond.wait_for(lambda: self._taken != seen, timeout)
+        finally:
+            self._lock.acquire()
+            self._depth = 1
+
+
+TAICHI_LOCK = TaichiLock()
+"""Held around Taichi work when two threads share the runtime (tracking and the mapping worker)."""
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .backend import TAICHI_LOCK
 from .config import Config
 from .fusion import KnownPoseFusion
 from .geometry import interpolate_pose, invert
@@ -142,6 +143,7 @@ class ExplicitPipeline:
             if self.lost_since is not None:
                 self._fill_gap(tracked)
             self.tracker.remember(frame, pose)
+            TAICHI_LOCK.handover()  # the mapping worker's next Taichi call may run here
             with section("fusion"):
                 with section("moving volume"):
                     self.moving.follow(pose[:3, 3])

@@ -13,9 +13,10 @@ beneath the warm-up, which had one thread), the quick start's rendered colours c
 
 Threads and Taichi: Taichi 1.7.4 is not thread-safe and holds the GIL while a kernel runs, so every
 Taichi call runs under :data:`~taichi_remix.backend.TAICHI_LOCK` (the frontend holds it for a whole
-frame; the coarse grid, which both threads use, takes it in its own methods and queries, and the hash
-grid's kernels take it too). The two threads overlap where torch computes without the GIL;
-:attr:`Reconstruction.overlap` measures how much.
+frame and hands it over to a waiting worker between search iterations and before fusion; the coarse
+grid, which both threads use, takes it in its own methods and queries, and the hash grid's kernels take
+it too). The two threads overlap where torch computes without the GIL; :attr:`Reconstruction.overlap`
+measures how much.
 
 Poses: the run's :class:`~taichi_remix.pose_store.PoseStore` holds every keyframe's tracked and
 corrected pose. The frontend adds keyframes there and carries new frames by its correction; mapping

@@ -80,3 +80,33 @@ def test_bad_settings_are_user_errors_before_taichi_starts(monkeypatch, kwargs, 
         monkeypatch.setenv(key, value)
     with pytest.raises(UserError, match=words):
         init_backend(**kwargs)
+
+
+def test_the_taichi_lock_is_handed_to_a_waiting_thread_at_a_safe_point_only():
+    import threading
+
+    from taichi_remix.backend import TaichiLock
+
+    lock, order = TaichiLock(), []
+    waiting = threading.Event()
+
+    def worker():
+        waiting.set()
+        with lock:
+            order.append("worker")
+
+    with lock:
+        lock.handover()  # nobody waits: a no-op
+        thread = threading.Thread(target=worker)
+        thread.start()
+        waiting.wait(5)
+        while not lock._waiting:  # the worker is blocked on the lock
+            threading.Event().wait(0.001)
+        with lock:
+            lock.handover(timeout=0.01)  # held twice (inside a nested section): not a safe point
+        order.append("holder, nested")
+        lock.handover(timeout=5)  # the worker takes it, runs, and gives it back
+        order.append("holder, after the handover")
+        assert lock._lock._is_owned() and lock._depth == 1
+    thread.join(5)
+    assert order == ["holder, nested", "worker", "holder, after the handover"]

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..backend import TAICHI_LOCK
 from ..config import TrackingConfig
 from ..io.frame import Frame
 from ..profiling import section
@@ -239,4 +240,5 @@ class Tracker:
                     best, best_size, best_fit = pose, size, fit
             if cfg.early_stop and k - gained >= cfg.stop_patience:
                 break  # the swarm stopped gaining: converged (or stuck)
+            TAICHI_LOCK.handover()  # the mapping worker's next Taichi call may run here
         return best, best_size, k + 1
