@@ -65,15 +65,16 @@ def frame_to_frame(seq) -> dict[str, list[np.ndarray]]:
         images = []
         for f in seq:
             depth = o3d.geometry.Image(np.where(f.depth <= cutoff, f.depth, 0).astype(np.float32))
+            color = o3d.geometry.Image(np.ascontiguousarray(f.rgb))
             images.append(o3d.geometry.RGBDImage.create_from_color_and_depth(
-                o3d.geometry.Image(np.ascontiguousarray(f.rgb)), depth, 1.0, cutoff, convert_rgb_to_intensity=True))
+                color, depth, 1.0, cutoff, convert_rgb_to_intensity=True))
         for name, term in terms.items():
             option = o3d.pipelines.odometry.OdometryOption()
             option.depth_max = cutoff
             motions = []
             for i in range(1, len(images)):
-                ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(images[i], images[i - 1], pinhole, np.eye(4),
-                                                                         term, option)
+                ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
+                    images[i], images[i - 1], pinhole, np.eye(4), term, option)
                 motions.append(T if ok else np.full((4, 4), np.nan))
             out[f"o3d f2f {name} {cutoff:g} m"] = motions
     return out
@@ -88,7 +89,8 @@ def frame_to_model(seq, cfg) -> np.ndarray:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seq", required=True, help="RGB-D sequence with ground-truth poses")
     parser.add_argument("--frames", type=int, default=3, help="first frames to compare (default 3)")
     args = parser.parse_args()
@@ -115,7 +117,8 @@ def main() -> None:
         rows = [("ground truth", truth[k])] + [(name, m[k]) for name, m in estimates.items()]
         for name, T in rows:
             t, r = motion(T)
-            print(f"  {name:24s} t [{t[0]:7.3f} {t[1]:7.3f} {t[2]:7.3f}]  r [{r[0]:6.3f} {r[1]:6.3f} {r[2]:6.3f}]")
+            print(f"  {name:24s} t [{t[0]:7.3f} {t[1]:7.3f} {t[2]:7.3f}]"
+                  f"  r [{r[0]:6.3f} {r[1]:6.3f} {r[2]:6.3f}]")
     print("distance of each estimate from the ground truth and from the consensus (median of the Open3D "
           "frame-to-frame estimates), mean over the pairs: cm, deg")
     consensus = []

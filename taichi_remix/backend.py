@@ -19,6 +19,7 @@ from .errors import UserError, detail, notice
 
 ARCHES = ("auto", "cpu", "cuda")
 
+
 class TaichiLock:
     """A reentrant lock around Taichi work that two threads share, whose holder can hand it over at a
     safe point (:meth:`handover`).

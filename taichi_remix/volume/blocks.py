@@ -33,7 +33,8 @@ class BlockData:
         """The arrays as tensors sharing their memory: ``torch.save`` writes a tensor's bytes straight to its
         file, where a numpy array is first copied into the pickle (a lite run's 221 MB checkpoint took
         1.6-2.4 s to write with its blocks as arrays, 0.75-0.8 s as tensors)."""
-        return {f.name: None if (v := getattr(self, f.name)) is None else torch.from_numpy(v) for f in fields(self)}
+        arrays = {f.name: getattr(self, f.name) for f in fields(self)}
+        return {name: None if a is None else torch.from_numpy(a) for name, a in arrays.items()}
 
     def __setstate__(self, state: dict) -> None:
         for name, value in state.items():
