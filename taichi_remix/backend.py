@@ -36,6 +36,8 @@ class TaichiLock:
 
     def __init__(self):
         self._lock = threading.RLock()
+        self._owner: int | None = None
+        """The holding thread's ident."""
         self._depth = 0
         """How many times the owner holds it (changed only by the owner)."""
         self._cond = threading.Condition()
@@ -52,11 +54,14 @@ class TaichiLock:
                 self._waiting -= 1
                 self._taken += 1
                 self._cond.notify_all()
+        self._owner = threading.get_ident()
         self._depth += 1
         return self
 
     def __exit__(self, *exc) -> None:
         self._depth -= 1
+        if not self._depth:
+            self._owner = None
         self._lock.release()
 
     def handover(self, timeout: float = 0.05) -> None:
@@ -64,17 +69,17 @@ class TaichiLock:
         run: when a thread waits for the lock, let it take the lock (for at most ``timeout`` seconds of
         waiting for it to do so), then take it back."""
         with self._cond:
-            if not self._waiting or self._depth != 1 or not self._lock._is_owned():
+            if not self._waiting or self._owner != threading.get_ident() or self._depth != 1:
                 return
             seen = self._taken
-        self._depth = 0
+        self._depth, self._owner = 0, None
         self._lock.release()
         try:
             with self._cond:
                 self._cond.wait_for(lambda: self._taken != seen, timeout)
         finally:
             self._lock.acquire()
-            self._depth = 1
+            self._depth, self._owner = 1, threading.get_ident()
 
 
 TAICHI_LOCK = TaichiLock()
