@@ -20,6 +20,13 @@ def require_open3d() -> None:
                          "Debian, apt-get install libusb-1.0-0") from None
 
 
+def shared_data() -> Path:
+    """The folder of real fixtures beside the repository, or ``$TAICHI_REMIX_SHARED_DATA`` (as the tests
+    find it), so a bench run from a worktree elsewhere finds them too."""
+    default = Path(__file__).resolve().parents[2] / "shared" / "data"
+    return Path(os.environ.get("TAICHI_REMIX_SHARED_DATA", default))
+
+
 def rss_mib() -> float:
     """Peak resident memory of this process so far (ru_maxrss is KiB on Linux)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -25,7 +25,7 @@ import tempfile
 from pathlib import Path
 from types import SimpleNamespace
 
-from common import require_open3d, synthetic
+from common import require_open3d, shared_data, synthetic
 
 HERE = Path(__file__).parent
 VARIANTS = {
@@ -44,7 +44,7 @@ VARIANTS = {
 }
 SEQUENCES = ["room:0:kinect:320x240:120", "room:2:kinect:320x240:120", "apartment:0:kinect:320x240:120",
              "apartment:2:kinect:320x240:120", "hall:0:none:320x240:120", "hall:0:kinect:320x240:120",
-             str(HERE.parent.parent / "shared/data/3dmatch_seq01_nvblox") + "@3"]
+             str(shared_data() / "3dmatch_seq01_nvblox") + "@3"]
 
 
 def resolve(spec: str) -> tuple[str, str, int]:

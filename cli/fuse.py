@@ -350,10 +350,12 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
         warn("the mixed field never started (no keyframe was mapped): mesh.ply is the coarse grid's mesh")
     written = run.folder.save_outputs(recon)
     if recon.mesh_source == "mixed":
-        click.echo(f"mapping: {mapping.steps('map')} steps, median {mapping.ms_per_step('map'):.0f} ms/step, "
-                   f"then {mapping.steps('final')} final steps; "
-                   f"BA ({run.cfg.ba.mode}): {mapping.steps('ba')} steps, median "
-                   f"{mapping.ms_per_step('ba'):.0f} ms/step, {mapping.reintegrated} keyframe re-integrations"
+        def steps(kind: str) -> str:
+            n = mapping.steps(kind)
+            return f"{n} steps" + (f", median {mapping.ms_per_step(kind):.0f} ms/step" if n else "")
+
+        click.echo(f"mapping: {steps('map')}, then {mapping.steps('final')} final steps; "
+                   f"BA ({run.cfg.ba.mode}): {steps('ba')}, {mapping.reintegrated} keyframe re-integrations"
                    + (f"; worker overlap {100 * recon.overlap:.0f} %" if recon.threaded else ""))
     info = run_info(run.cfg, recon, recon.wall_s, run.backend)
     tracking = recon.pose_source.tracks

@@ -19,7 +19,7 @@ import numpy as np
 import taichi as ti
 
 from ..geometry import Intrinsics
-from .query import trilinear, trilinear_value
+from .query import nearest_voxel, trilinear, trilinear_value
 from .sparse import SparseVolume
 
 TILE = 8
@@ -89,7 +89,7 @@ def _raycast_kernel(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy
         hit_t = -1.0
         while t <= t_end and hit_t < 0:
             x = o + d * t
-            voxel = ti.floor(x / vol.voxel_size, ti.i32)
+            voxel = ti.floor(x * (1.0 / vol.voxel_size), ti.i32)
             block = vol.block_of(voxel)
             step = vol.voxel_size
             if not vol.in_window(block) or not ti.is_active(vol.fields.block_snode,
@@ -97,7 +97,7 @@ def _raycast_kernel(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy
                 prev_valid = 0
                 step = vol.block_size * 0.5  # skip unallocated space a half block at a time
             else:
-                s = vol.slot(ti.round(x / vol.voxel_size, ti.i32))
+                s = vol.slot(nearest_voxel(vol, x))
                 if vol.fields.weight[s] > 0 and vol.fields.tsdf[s] >= 1.0:
                     # Free space: every view saw the nearest voxel (at most half a diagonal away) a
                     # truncation or more in front of the surface, so one read, not eight, bounds the step;
