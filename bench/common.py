@@ -79,6 +79,32 @@ def depth_cut(seq_path: str, frames: int, max_depth: float, out: Path) -> str:
     return str(out)
 
 
+def points_reference(seq_path: str, frames: int, out: Path, spacing: float = 0.01) -> Path:
+    """A reference that no fusion method shaped: the depth pixels of the first ``frames`` frames
+    back-projected at their reference poses, one point per ``spacing`` cube, written as a PLY point cloud
+    to ``out`` (a fused reference is Open3D's own TSDF, which favours Open3D's mesh)."""
+    import numpy as np
+    import trimesh
+
+    from taichi_remix.geometry import pixel_rays
+    from taichi_remix.io.sequence import open_sequence
+
+    seq = open_sequence(seq_path)
+    clouds = []
+    for i, frame in zip(range(frames), seq):
+        if frame.gt_pose is None:
+            raise SystemExit(f"{seq_path}: frame {i} has no reference pose to place its depth at")
+        ok = frame.depth > 0
+        cam = (pixel_rays(frame.intrinsics) * frame.depth[..., None])[ok]
+        clouds.append(cam @ frame.gt_pose[:3, :3].T + frame.gt_pose[:3, 3])
+    points = np.concatenate(clouds)
+    _, first = np.unique(np.floor(points / spacing).astype(np.int64), axis=0, return_index=True)
+    tmp = out.with_name(out.name + ".tmp.ply")
+    trimesh.PointCloud(points[np.sort(first)]).export(tmp)
+    os.replace(tmp, out)
+    return out
+
+
 def fused_reference(seq_path: str, frames: int, out: Path, voxel: float = 0.01, max_depth: float = 10.0) -> Path:
     """The reference surface of a sequence without a ground-truth mesh (real frames): its first ``frames``
     frames fused at their reference poses by Open3D's VoxelBlockGrid (``voxel``, Open3D's default

@@ -8,7 +8,9 @@ which also writes its mesh, twice: at its own default truncation (8 voxels; the 
 divide by) and at ours. Every run folder is then scored by ``taichi-remix eval`` with the same culling, so
 the trajectories and meshes are measured alike: against the sequence's gt_mesh.ply, or on real frames
 without one against a TSDF that Open3D fuses at the reference poses (``--reference fused``; 1 cm voxels,
-every observed voxel kept). Then every run and the reference read a copy of the sequence whose depth
+every observed voxel kept). That reference is Open3D's own integrator at its own truncation, so it
+favours Open3D's mesh; ``--reference points`` scores against the depth pixels themselves instead, placed
+at the reference poses, one per 1 cm cube. Then every run and the reference read a copy of the sequence whose depth
 stops at ``--max-depth`` (6 m: where both systems cut), so the reference holds what the systems could
 fuse and the culling keeps what they saw. Prints wall time per frame (taichi-remix: from the first frame
 to the end of the final mapping pass, i.e. before meshing; Open3D: its per-frame total), the ratio to
@@ -20,6 +22,7 @@ images: about 1 ms a 640x480 frame that Open3D's own reader would not spend), an
     python bench/online.py                                  # 300 frames of a 640x480 room, Kinect noise
     python bench/online.py --frames 60 --width 320 --height 240 --presets lite
     python bench/online.py --seq ../shared/data/3dmatch_seq01_nvblox --frames 3 --presets lite
+    python bench/online.py --seq ../shared/data/3dmatch_seq01_nvblox --frames 3 --presets lite --reference points
     python bench/online.py --presets lite --set mapping.final_iterations=50    # a config variant
     python bench/online.py --rounds 3          # then two more timing rounds, and the median ratios
 
@@ -38,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import depth_cut, fused_reference, require_open3d, synthetic
+from common import depth_cut, fused_reference, points_reference, require_open3d, synthetic
 from track import OPEN3D_TRUNC
 
 BENCH = Path(__file__).resolve().parent
@@ -104,9 +107,10 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a config override of every taichi-remix run (repeatable)")
     ap.add_argument("--out", help="folder for the run folders (default: a new temporary folder)")
-    ap.add_argument("--reference", choices=["auto", "fused"], default="auto",
+    ap.add_argument("--reference", choices=["auto", "fused", "points"], default="auto",
                     help="surface the meshes are scored against: the sequence's gt_mesh.ply (auto, when it has "
-                         "one) or a TSDF fused at the reference poses (fused; auto without gt_mesh.ply)")
+                         "one), a TSDF fused at the reference poses (fused; auto without gt_mesh.ply) or the "
+                         "depth pixels placed at the reference poses, 1 cm apart (points: shaped by no method)")
     ap.add_argument("--max-depth", type=float, default=6.0,
                     help="with a fused reference: depth cut-off of the sequence copy all systems read (metres)")
     ap.add_argument("--rounds", type=int, default=1,
@@ -128,7 +132,10 @@ def main() -> None:
     from taichi_remix.io.sequence import detect_layout
 
     reference = None
-    if args.reference == "fused" or not (Path(seq) / "gt_mesh.ply").is_file():
+    if args.reference == "points":
+        seq = depth_cut(seq, args.frames, args.max_depth, out / "sequence")
+        reference = points_reference(seq, args.frames, out / "reference_points.ply")
+    elif args.reference == "fused" or not (Path(seq) / "gt_mesh.ply").is_file():
         seq = depth_cut(seq, args.frames, args.max_depth, out / "sequence")
         reference = fused_reference(seq, args.frames, out / "reference.ply", max_depth=args.max_depth)
     config = dataset_config_for(detect_layout(seq), Path(seq)) or "full"  # Open3D at our voxel size
@@ -164,7 +171,8 @@ def main() -> None:
             run = json.loads((folder / "metrics.json").read_text())["run"]
             rounds[preset].append(1e3 * run["wall_s"] / run["frames"])
 
-    against = (f"a TSDF fused at the reference poses ({reference}; depth cut at {args.max_depth:g} m)"
+    kind = "the depth pixels at" if args.reference == "points" else "a TSDF fused at"
+    against = (f"{kind} the reference poses ({reference}; depth cut at {args.max_depth:g} m)"
                if reference else "gt_mesh.ply")
     print(f"{o3d['frames']} frames of {seq}; {args.threads} threads; meshes against {against}, culled by every "
           f"5th frame, F1 at 5 cm; Open3D's mesh: voxels of weight > {o3d_weight:g}")
