@@ -2,11 +2,14 @@
 
 Both fuse the same frames at the same voxel size, truncation (3 voxels) and thread count; each runs in
 its own subprocess so that peak memory (max RSS) is its own. Prints the per-frame times of each and
-their ratios (Taichi / Open3D: below 1 is faster).
+their ratios (Taichi / Open3D: below 1 is faster). Per-frame times of one process vary by up to 40 % from
+the next process's on this 2-core machine, for both systems; ``--rounds N`` runs the pair N times in turn and
+prints every round's ratios and the medians over the rounds (the table shows the medians).
 
     python bench/integrate.py                      # 640x480 synthetic room, 1 cm, 30 frames
     python bench/integrate.py --voxel 0.02 --seq path/to/sequence
     python bench/integrate.py --kernels             # also Taichi's kernel profiler table of our run
+    python bench/integrate.py --rounds 3            # three processes of each, in turn: median ratios
 """
 
 import argparse
@@ -111,6 +114,7 @@ def main() -> None:
     parser.add_argument("--voxel", type=float, default=0.01)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--kernels", action="store_true", help="also print Taichi's kernel profiler table of our run")
+    parser.add_argument("--rounds", type=int, default=1, help="runs of each system, in turn (medians reported)")
     parser.add_argument("--only", choices=["taichi", "open3d"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.only:
@@ -123,25 +127,34 @@ def main() -> None:
 
             args.seq = str(generate(Path(tmp) / "room", frames=args.frames, width=640, height=480))
         env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
-        results, kernel_table = {}, ""
-        for name in ("taichi", "open3d"):
-            cmd = [sys.executable, __file__, "--only", name, "--seq", args.seq, "--frames", str(args.frames),
-                   "--voxel", str(args.voxel), "--threads", str(args.threads)]
-            child_env = {**env, "TAICHI_REMIX_KERNEL_PROFILER": "1"} if name == "taichi" and args.kernels else env
-            out = subprocess.run(cmd, capture_output=True, text=True, env=child_env)
-            if out.returncode:
-                sys.exit(f"{name} run failed:\n{out.stderr[-2000:]}")
-            lines = out.stdout.strip().splitlines()
-            results[name] = json.loads(lines[-1])
-            if name == "taichi" and args.kernels:
-                kernel_table = "\n".join(line for line in lines[:-1] if not line.startswith("[Taichi]"))
-    t, o = results["taichi"], results["open3d"]
-    print(f"{t['frames']} frames of {t['size']} from {args.seq}, voxel {args.voxel * 100:g} cm, "
-          f"{args.threads} threads (times are medians per frame)")
+        runs, kernel_table = {"taichi": [], "open3d": []}, ""
+        for r in range(args.rounds):
+            for name in ("taichi", "open3d"):
+                cmd = [sys.executable, __file__, "--only", name, "--seq", args.seq, "--frames", str(args.frames),
+                       "--voxel", str(args.voxel), "--threads", str(args.threads)]
+                profile = name == "taichi" and args.kernels and r == 0
+                out = subprocess.run(cmd, capture_output=True, text=True,
+                                     env={**env, "TAICHI_REMIX_KERNEL_PROFILER": "1"} if profile else env)
+                if out.returncode:
+                    sys.exit(f"{name} run failed:\n{out.stderr[-2000:]}")
+                lines = out.stdout.strip().splitlines()
+                runs[name].append(json.loads(lines[-1]))
+                if profile:
+                    kernel_table = "\n".join(line for line in lines[:-1] if not line.startswith("[Taichi]"))
+    t, o = ({key: float(np.median([run[key] for run in runs[name]])) for key in runs[name][0] if key != "size"}
+            for name in ("taichi", "open3d"))
+    over = f", then over {args.rounds} rounds" if args.rounds > 1 else ""
+    print(f"{int(t['frames'])} frames of {runs['taichi'][0]['size']} from {args.seq}, voxel {args.voxel * 100:g} cm, "
+          f"{args.threads} threads (times are medians per frame{over})")
     print(f"{'':>20} {'taichi-remix':>14} {'Open3D':>10} {'ratio':>8}")
     for key, label in [("integrate_ms", "integrate ms/frame"), ("raycast_ms", "ray cast ms/frame"),
                        ("blocks", "blocks"), ("volume_mib", "voxel data MiB"), ("peak_rss_mib", "peak RSS MiB")]:
         print(f"{label:>20} {t[key]:>14.1f} {o[key]:>10.1f} {t[key] / o[key]:>8.2f}")
+    if args.rounds > 1:
+        for key, label in [("integrate_ms", "integrate"), ("raycast_ms", "ray cast")]:
+            ratios = [a[key] / b[key] for a, b in zip(runs["taichi"], runs["open3d"])]
+            print(f"{label} ratio per round: " + " ".join(f"{x:.2f}" for x in ratios)
+                  + f" (median {np.median(ratios):.2f})")
     if kernel_table:
         print("Taichi kernels of the taichi-remix run (the profiler syncs after each launch):")
         print(kernel_table)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import taichi as ti
+import torch
 
 from ..errors import UserError
 from .blocks import BlockData, export_blocks, write_blocks
@@ -48,27 +49,40 @@ class VolumeFull(UserError):
     pick larger voxels or a shorter depth range)."""
 
 
+@ti.kernel
+def _smooth_quads(depth: ti.types.ndarray(), band: ti.f32, quads: ti.types.ndarray()):
+    """``quads[v, u]`` = 1 where the four pixels from (u, v) to (u + 1, v + 1) are valid and within ``band`` of
+    each other (one smooth surface: :func:`_depth_at` interpolates them), else 0."""
+    height, width = depth.shape[0], depth.shape[1]
+    for v, u in ti.ndrange(height, width):
+        smooth = 0
+        if u + 1 < width and v + 1 < height:
+            d00, d01 = depth[v, u], depth[v, u + 1]
+            d10, d11 = depth[v + 1, u], depth[v + 1, u + 1]
+            lo = ti.min(ti.min(d00, d01), ti.min(d10, d11))
+            hi = ti.max(ti.max(d00, d01), ti.max(d10, d11))
+            smooth = lo > 0 and hi - lo < band
+        quads[v, u] = ti.cast(smooth, ti.u8)
+
+
 @ti.func
-def _depth_at(depth: ti.template(), uf, vf, u, v, band):
-    """Depth at sub-pixel (uf, vf): bilinear over the four surrounding pixels when all are valid and
-    within ``band`` of each other (one smooth surface), else the nearest pixel (u, v).
+def _depth_at(depth: ti.template(), quads: ti.template(), uf, vf, u, v):
+    """Depth at sub-pixel (uf, vf): bilinear over the four surrounding pixels where :func:`_smooth_quads`
+    marked them one smooth surface, else the nearest pixel (u, v).
 
     Nearest-pixel lookups step the projective distance by a whole pixel's depth range: on a floor seen
     at grazing angles 4-5 m away at 320x240 that is +-3 cm, a full truncation, so a single frame's map
-    disagreed with the next frame by 0.2-0.3 truncations even without noise.
+    disagreed with the next frame by 0.2-0.3 truncations even without noise. The quads are marked once a
+    frame: testing the four pixels at every voxel took a third of the 1 cm update.
     """
     d = depth[v, u]
     u0 = ti.cast(ti.floor(uf), ti.i32)
     v0 = ti.cast(ti.floor(vf), ti.i32)
-    if 0 <= u0 and u0 + 1 < depth.shape[1] and 0 <= v0 and v0 + 1 < depth.shape[0]:
-        d00, d01 = depth[v0, u0], depth[v0, u0 + 1]
-        d10, d11 = depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]
-        lo = ti.min(ti.min(d00, d01), ti.min(d10, d11))
-        hi = ti.max(ti.max(d00, d01), ti.max(d10, d11))
-        if lo > 0 and hi - lo < band:
-            a = uf - u0
-            b = vf - v0
-            d = (1 - b) * ((1 - a) * d00 + a * d01) + b * ((1 - a) * d10 + a * d11)
+    if u0 >= 0 and v0 >= 0 and quads[v0, u0]:  # (u, v) is in the image, so u0 and v0 are below its size
+        a = uf - u0
+        b = vf - v0
+        d = ((1 - b) * ((1 - a) * depth[v0, u0] + a * depth[v0, u0 + 1])
+             + b * ((1 - a) * depth[v0 + 1, u0] + a * depth[v0 + 1, u0 + 1]))
     return d
 
 
@@ -228,10 +242,10 @@ class SparseVolume:
                                  "tree); use larger voxels or a smaller sensor.max_depth")
         if self.code_pool is not None:
             self.code_pool.assign(self._touched, n)
-        if self.with_color:
-            self._update_voxels(depth, rgb, pose32, *k, n, float(sign))
-        else:
-            self._update_voxels(depth, depth, pose32, *k, n, float(sign))
+        quads = (torch.empty(depth.shape, dtype=torch.uint8, device=depth.device) if isinstance(depth, torch.Tensor)
+                 else np.empty(depth.shape, np.uint8))
+        _smooth_quads(depth, self.trunc, quads)
+        self._update_voxels(depth, rgb if self.with_color else depth, quads, pose32, *k, n, float(sign))
         self._last_touched = n
         return n
 
@@ -280,9 +294,15 @@ class SparseVolume:
                                     self._touched[k] = block
 
     @ti.kernel
-    def _update_voxels(self, depth: ti.types.ndarray(), rgb: ti.types.ndarray(), pose: ti.types.ndarray(),
-                       fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, n_blocks: ti.i32, sign: ti.f32):
-        """Project every voxel of the touched blocks into the frame and update its running average."""
+    def _update_voxels(self, depth: ti.types.ndarray(), rgb: ti.types.ndarray(), quads: ti.types.ndarray(),
+                       pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, n_blocks: ti.i32,
+                       sign: ti.f32):
+        """Project every voxel of the touched blocks into the frame and update its running average.
+
+        A voxel's camera-frame position is its row's start plus a step along the block's last axis, and
+        its pixel one reciprocal and a floor per axis away (against a 3x3 product per voxel, two divisions
+        and ``ti.round``: the 1 cm update 13 % faster; 16 of 1.48 M voxels crossed a threshold the other way).
+        """
         R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         height, width = depth.shape[0], depth.shape[1]
@@ -293,32 +313,34 @@ class SparseVolume:
             # Camera-frame position of the block's first voxel and the steps along the voxel axes.
             p0 = R.transpose() @ (origin * self.voxel_size - t)
             step = R.transpose() * self.voxel_size
-            for i in range(BLOCK_VOXELS):
-                local = ti.Vector([i // (BLOCK * BLOCK), (i // BLOCK) % BLOCK, i % BLOCK])
-                p = p0 + step @ local
-                if p.z > 1e-6:
-                    uf = fx * p.x / p.z + cx
-                    vf = fy * p.y / p.z + cy
-                    u = ti.cast(ti.round(uf), ti.i32)
-                    v = ti.cast(ti.round(vf), ti.i32)
-                    # The bilinear depth lies within a truncation of the nearest pixel's (it is taken only
-                    # where the four pixels do), so the nearest one decides alone for most voxels: none
-                    # where it is missing or far in front of the voxel, free space where far behind.
-                    d = 0.0
-                    if 0 <= u < width and 0 <= v < height:
-                        d = depth[v, u]
-                    if d > 0 and d - p.z >= -(BEHIND_BAND + 1.0) * self.trunc:
-                        if d - p.z <= 2.0 * self.trunc:
-                            d = _depth_at(depth, uf, vf, u, v, self.trunc)
-                        sdf = d - p.z
-                        if sdf >= -BEHIND_BAND * self.trunc:
-                            obs = ti.min(1.0, ti.max(-1.0, sdf / self.trunc))
-                            s = base_slot + local
-                            self._fuse(s, obs, sign)
-                            if ti.static(self.with_color):
-                                if ti.abs(sdf) < self.trunc:
-                                    c = ti.Vector([rgb[v, u, 0], rgb[v, u, 1], rgb[v, u, 2]]) / 255.0
-                                    self._fuse_color(s, c, sign)
+            for i, j in ti.ndrange(BLOCK, BLOCK):
+                row = p0 + step[:, 0] * i + step[:, 1] * j
+                for l in range(BLOCK):
+                    p = row + step[:, 2] * l
+                    if p.z > 1e-6:
+                        inv_z = 1.0 / p.z
+                        uf = fx * p.x * inv_z + cx
+                        vf = fy * p.y * inv_z + cy
+                        u = ti.cast(ti.floor(uf + 0.5), ti.i32)
+                        v = ti.cast(ti.floor(vf + 0.5), ti.i32)
+                        # The bilinear depth lies within a truncation of the nearest pixel's (it is taken only
+                        # where the four pixels do), so the nearest one decides alone for most voxels: none
+                        # where it is missing or far in front of the voxel, free space where far behind.
+                        d = 0.0
+                        if 0 <= u < width and 0 <= v < height:
+                            d = depth[v, u]
+                        if d > 0 and d - p.z >= -(BEHIND_BAND + 1.0) * self.trunc:
+                            if d - p.z <= 2.0 * self.trunc:
+                                d = _depth_at(depth, quads, uf, vf, u, v)
+                            sdf = d - p.z
+                            if sdf >= -BEHIND_BAND * self.trunc:
+                                obs = ti.min(1.0, ti.max(-1.0, sdf / self.trunc))
+                                s = base_slot + ti.Vector([i, j, l])
+                                self._fuse(s, obs, sign)
+                                if ti.static(self.with_color):
+                                    if ti.abs(sdf) < self.trunc:
+                                        c = ti.Vector([rgb[v, u, 0], rgb[v, u, 1], rgb[v, u, 2]]) / 255.0
+                                        self._fuse_color(s, c, sign)
 
     @ti.func
     def _average(self, value: ti.template(), weight: ti.template(), s, obs, sign, empty):
