@@ -77,6 +77,36 @@ def test_a_view_of_no_block_renders_nothing(sphere_volume):
     assert not view.depth.any()
 
 
+def test_wide_blocks_start_rays_at_the_surface_and_render_what_block_bounds_do(monkeypatch):
+    """At 2 cm voxels (16 cm blocks) a ray starts near the surface voxels of its tile, not at the nearest block
+    corner there (:func:`~taichi_remix.volume.raycast._surface_ranges`): a sphere in front of a wall, seen from
+    a new view, renders as from the blocks' bounds, as close to the truth. They differ only along the sphere's
+    rim, where frames that fused free space and frames that fused the band behind the sphere leave spurious
+    crossings that the two step sequences meet or pass."""
+    from taichi_remix.volume import raycast as raycast_module
+    from taichi_remix.volume.sparse import SparseVolume
+
+    wall = CENTER[2] + 0.5
+    vol = SparseVolume(0.02, 0.06, extent=(20.0, 20.0, 20.0), with_color=True)
+    assert vol.block_size >= raycast_module.WIDE_BLOCK
+    for k, pose in enumerate(orbit_poses()):
+        sphere = sphere_depth(CAMERA, pose, CENTER, RADIUS)
+        depth = np.where(sphere > 0, sphere, plane_depth(CAMERA, pose, [0, 0, 1], wall))
+        vol.integrate(depth, colour_image(CAMERA, k), CAMERA, pose)
+    pose = orbit_poses(3)[1] @ se3_exp(np.array([0.02, 0.01, 0.0, 0.0, 0.0, 0.02]))
+    sphere = sphere_depth(CAMERA, pose, CENTER, RADIUS)
+    truth = np.where(sphere > 0, sphere, plane_depth(CAMERA, pose, [0, 0, 1], wall))
+    surface = raycast_module.raycast(vol, CAMERA, pose)
+    monkeypatch.setattr(raycast_module, "WIDE_BLOCK", np.inf)
+    blocks = raycast_module.raycast(vol, CAMERA, pose)
+    hit = blocks.depth > 0
+    assert hit.mean() > 0.9 and np.mean((surface.depth > 0) == hit) > 0.999
+    both = hit & (surface.depth > 0)
+    assert np.mean(np.abs(surface.depth[both] - blocks.depth[both]) > 3e-3) < 0.01
+    errors = [np.abs(view.depth[both] - truth[both]) for view in (surface, blocks)]
+    assert np.median(errors[0]) < 1e-4 and np.percentile(errors[0], 99) < np.percentile(errors[1], 99) + 1e-3
+
+
 def test_mesh_of_a_sphere_lies_on_it(sphere_volume):
     from taichi_remix.volume.mesh import extract_mesh
 

@@ -11,6 +11,14 @@ TSDF times the truncation and at least a voxel. Gradient and colour are read onc
 march on nearest voxels only was slower on noisy frames: their sign changes bracket no trilinear zero,
 and the rays march on. 30 frames of the 640x480 room (Kinect noise) at 1 cm: 168 -> 84 ms a cast,
 depth within 0.11 mm (median) and 2.1 mm (99th percentile) of the earlier cast's, 0.1 % fewer hits.
+
+A block's corners bound its surface loosely when blocks are wide: at 2 cm voxels a ray started on
+average 35 cm in front of the first allocated block, and 17 steps per ray were half spent crossing
+unallocated space. From :data:`~.sparse.WIDE_BLOCK` up, the range pass reads the voxels instead
+(:func:`_surface_ranges`): every 2x2x2 group holding an observed voxel behind a surface covers the tiles
+and depths that a crossing reading it can reach, and rays start within a few voxels of the surface
+(8.5 steps per ray). Same 30 frames at 2 cm: 78 -> 68 ms a cast, 0.01 % more hits; at 1 cm reading
+every voxel (18 against 11 ms) costs what the shorter march saves.
 """
 
 from dataclasses import dataclass
@@ -20,10 +28,14 @@ import taichi as ti
 
 from ..geometry import Intrinsics
 from .query import nearest_voxel, trilinear, trilinear_value
-from .sparse import SparseVolume
+from .layout import BLOCK
+from .sparse import WIDE_BLOCK, SparseVolume
 
 TILE = 8
 """Pixels per side of the tiles whose depth range the blocks bound."""
+
+GROUP_REACH = 2.61
+"""Voxels from a 2x2x2 group's centre within which a zero crossing that reads one of its voxels lies."""
 
 
 @dataclass(frozen=True)
@@ -38,6 +50,22 @@ class RayCast:
     """[H, W, 3] float32 unit world normals (pointing towards the camera side of the surface)."""
 
 
+@ti.func
+def _cover(z_lo: ti.template(), z_hi: ti.template(), umin, umax, vmin, vmax, lo, hi):
+    """Widen to [lo, hi] the depth range of every tile that the pixel box [umin, umax] x [vmin, vmax] touches."""
+    tiles_y, tiles_x = z_lo.shape[0], z_lo.shape[1]
+    tx0 = ti.max(0, ti.cast(ti.floor(umin / TILE), ti.i32))
+    tx1 = ti.min(tiles_x - 1, ti.cast(ti.floor(umax / TILE), ti.i32))
+    ty0 = ti.max(0, ti.cast(ti.floor(vmin / TILE), ti.i32))
+    ty1 = ti.min(tiles_y - 1, ti.cast(ti.floor(vmax / TILE), ti.i32))
+    for ty, tx in ti.ndrange((ty0, ty1 + 1), (tx0, tx1 + 1)):
+        # A plain read first: most tiles already hold a wider range, and atomics bounce between threads.
+        if z_lo[ty, tx] > lo:
+            ti.atomic_min(z_lo[ty, tx], lo)
+        if z_hi[ty, tx] < hi:
+            ti.atomic_max(z_hi[ty, tx], hi)
+
+
 @ti.kernel
 def _block_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32,
                   near: ti.f32, far: ti.f32, z_lo: ti.types.ndarray(), z_hi: ti.types.ndarray()):
@@ -45,7 +73,6 @@ def _block_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy: 
     where none does). A block counts one voxel beyond its faces: a trilinear sample there reads it."""
     R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     o = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
-    tiles_y, tiles_x = z_lo.shape[0], z_lo.shape[1]
     for b in ti.grouped(vol.fields.block_snode):
         corner = vol.window_block(b) * vol.block_size - vol.voxel_size
         side = vol.block_size + 2 * vol.voxel_size
@@ -61,15 +88,44 @@ def _block_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy: 
                 umin, umax = ti.min(umin, u), ti.max(umax, u)
                 vmin, vmax = ti.min(vmin, v), ti.max(vmax, v)
         if zmax >= near and zmin <= far:
-            tx0, tx1, ty0, ty1 = 0, tiles_x - 1, 0, tiles_y - 1
-            if zmin > 1e-6:  # wholly in front of the camera: its corners bound its projection
-                tx0 = ti.max(0, ti.cast(ti.floor(umin / TILE), ti.i32))
-                tx1 = ti.min(tiles_x - 1, ti.cast(ti.floor(umax / TILE), ti.i32))
-                ty0 = ti.max(0, ti.cast(ti.floor(vmin / TILE), ti.i32))
-                ty1 = ti.min(tiles_y - 1, ti.cast(ti.floor(vmax / TILE), ti.i32))
-            for ty, tx in ti.ndrange((ty0, ty1 + 1), (tx0, tx1 + 1)):
-                ti.atomic_min(z_lo[ty, tx], ti.max(zmin, near))
-                ti.atomic_max(z_hi[ty, tx], zmax)
+            if zmin <= 1e-6:  # partly behind the camera: its corners do not bound its projection
+                umin, umax, vmin, vmax = -1e9, 1e9, -1e9, 1e9
+            _cover(z_lo, z_hi, umin, umax, vmin, vmax, ti.max(zmin, near), zmax)
+
+
+@ti.kernel
+def _surface_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32,
+                    cy: ti.f32, near: ti.f32, far: ti.f32, z_lo: ti.types.ndarray(), z_hi: ti.types.ndarray()):
+    """Per tile, a depth range [z_lo, z_hi] that holds every zero crossing its rays can meet: each 2x2x2 voxel
+    group with an observed voxel at TSDF <= 0 covers the tiles and depths within :data:`GROUP_REACH` voxels
+    of its centre (a crossing lies in a trilinear cell with such a corner, within 1.74 voxels of it, and
+    the corner within 0.87 of the group's centre), with a voxel to spare in depth."""
+    R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
+    o = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
+    f = ti.max(fx, fy)
+    reach = GROUP_REACH * vol.voxel_size
+    margin = reach + vol.voxel_size
+    for b in ti.grouped(vol.fields.block_snode):
+        origin = vol.window_block(b) * BLOCK
+        base = vol.slot(origin)
+        p0 = R.transpose() @ (origin * vol.voxel_size - o)
+        step = R.transpose() * vol.voxel_size
+        for gi, gj, gl in ti.ndrange(BLOCK // 2, BLOCK // 2, BLOCK // 2):
+            inside = 0
+            for c in ti.static(range(8)):
+                s = base + ti.Vector([2 * gi + (c >> 2), 2 * gj + ((c >> 1) & 1), 2 * gl + (c & 1)])
+                if vol.fields.weight[s] > 0 and vol.fields.tsdf[s] <= 0.0:
+                    inside = 1
+            if inside:
+                p = p0 + step @ (ti.Vector([gi, gj, gl]) * 2.0 + 0.5)
+                if p.norm() + margin >= near and p.z - margin <= far:  # else no crossing within [near, far]
+                    umin, umax, vmin, vmax = -1e9, 1e9, -1e9, 1e9  # near the camera plane: every tile
+                    if p.z > 2.0 * reach:
+                        r = f * reach / (p.z - reach)  # pixels
+                        u = fx * p.x / p.z + cx
+                        v = fy * p.y / p.z + cy
+                        umin, umax, vmin, vmax = u - r, u + r, v - r, v + r
+                    _cover(z_lo, z_hi, umin, umax, vmin, vmax, p.z - margin, p.z + margin)
 
 
 @ti.kernel
@@ -150,6 +206,7 @@ def raycast(vol: SparseVolume, intrinsics: Intrinsics, pose: np.ndarray, near: f
     z_hi = np.zeros(tiles, np.float32)
     pose32 = np.ascontiguousarray(pose, dtype=np.float32)
     k = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
-    _block_ranges(vol, pose32, *k, near, far, z_lo, z_hi)
+    ranges = _surface_ranges if vol.block_size >= WIDE_BLOCK - 1e-9 else _block_ranges
+    ranges(vol, pose32, *k, near, far, z_lo, z_hi)
     _raycast_kernel(vol, pose32, *k, near, far, z_lo, z_hi, depth, rgb, normals)
     return RayCast(depth, rgb, normals)

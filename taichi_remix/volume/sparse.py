@@ -29,6 +29,13 @@ MAX_TOUCHED_BLOCKS = 1 << 18
 # of those at stride 1 (at stride 4: 99.3 %), integration 1.7x (1 cm) and 2.3x (2 cm) faster.
 TOUCH_STRIDE = 2
 
+# Blocks this wide or wider (2 cm voxels up: the building preset's moving volume, every coarse grid) are
+# listed from every fourth pixel instead: the gaps between sampled rays are small against a block. Same
+# room: at 2 cm stride 4 kept 99.997 % of stride 2's band voxels and made integration 17 % faster (at 1 cm
+# it would keep 99.935 %, 10 % faster).
+WIDE_BLOCK = 0.16
+WIDE_BLOCK_TOUCH_STRIDE = 4
+
 # Voxels up to this many truncation distances behind the measured depth are updated (clamped to -1).
 # With the usual cut at one truncation, noise drops the voxels just behind the surface whose noisy
 # SDF fell below -trunc, so the average near the surface is biased positive and the zero crossing sits
@@ -121,6 +128,8 @@ class SparseVolume:
         self.trunc = float(trunc)
         self.max_weight = float(max_weight)
         self.block_size = self.voxel_size * BLOCK
+        self.touch_stride = WIDE_BLOCK_TOUCH_STRIDE if self.block_size >= WIDE_BLOCK - 1e-9 else TOUCH_STRIDE
+        """Pixel stride of the pass that lists a frame's blocks."""
         extent = tuple(extent or (1000.0, 1000.0, 1000.0))
         self._extent = extent
         window = [math.ceil(e / self.block_size) + 1 for e in extent]
@@ -262,9 +271,9 @@ class SparseVolume:
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         step = ti.min(self.block_size * 0.5, self.trunc)
         n_steps = ti.cast(ti.ceil((1.0 + BEHIND_BAND) * self.trunc / step), ti.i32)
-        for vs, us in ti.ndrange((depth.shape[0] + TOUCH_STRIDE - 1) // TOUCH_STRIDE,
-                                 (depth.shape[1] + TOUCH_STRIDE - 1) // TOUCH_STRIDE):
-            v, u = vs * TOUCH_STRIDE, us * TOUCH_STRIDE
+        stride = ti.static(self.touch_stride)
+        for vs, us in ti.ndrange((depth.shape[0] + stride - 1) // stride, (depth.shape[1] + stride - 1) // stride):
+            v, u = vs * stride, us * stride
             d = depth[v, u]
             if d > 0:
                 ray = ti.Vector([(u - cx) / fx, (v - cy) / fy, 1.0])
