@@ -107,12 +107,20 @@ def test_nearest_codes_follow_the_tsdf_through_moves_and_a_checkpoint():
     check(moving)
     restored = pickle.loads(pickle.dumps(moving))
     check(restored)  # a restored volume rebuilds its codes
+    def listed_as_allocated(volume):  # the block list (ray casts loop over it) holds each allocated block once
+        listed = volume.listed_blocks()
+        return np.array_equal(listed[np.lexsort(listed.T[::-1])], volume.export_blocks().coords)
+
     for volume in (moving, restored):  # the running block count follows allocations, moves and restores
         assert volume.allocated == volume.memory().blocks > 0
+        assert listed_as_allocated(volume)
     depth, pose = corridor_depth(corridor_pose(41, 0.05)), corridor_pose(41, 0.05)
     for volume in (moving, restored):
         volume.integrate(depth, np.zeros((*depth.shape, 3), np.uint8), INTR, pose)
         assert volume.allocated == volume.memory().blocks
+        assert listed_as_allocated(volume)
+    moving.clear()
+    assert len(moving.listed_blocks()) == 0
 
 
 def test_codes_score_like_the_float_tsdf_and_clear_on_deintegration():

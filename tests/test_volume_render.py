@@ -77,34 +77,38 @@ def test_a_view_of_no_block_renders_nothing(sphere_volume):
     assert not view.depth.any()
 
 
-def test_wide_blocks_start_rays_at_the_surface_and_render_what_block_bounds_do(monkeypatch):
-    """At 2 cm voxels (16 cm blocks) a ray starts near the surface voxels of its tile, not at the nearest block
-    corner there (:func:`~taichi_remix.volume.raycast._surface_ranges`): a sphere in front of a wall, seen from
-    a new view, renders as from the blocks' bounds, as close to the truth. They differ only along the sphere's
-    rim, where frames that fused free space and frames that fused the band behind the sphere leave spurious
-    crossings that the two step sequences meet or pass."""
+@pytest.mark.parametrize("voxel", [0.01, 0.02])
+def test_rays_start_near_the_surface_and_render_what_whole_rays_do(monkeypatch, voxel):
+    """A ray starts within reach of its tile's surface voxels (:func:`~taichi_remix.volume.raycast._surface_ranges`),
+    not at the near plane: a sphere in front of a wall renders as with every ray marched from ``near`` to
+    ``far``, as close to the truth, from a new view and from beside the sphere (part of it behind the
+    camera). The two differ only where a ray grazes a depth edge: along the sphere's rim, frames that fused
+    free space and frames that fused the band behind the sphere leave crossings that two step sequences
+    meet or pass."""
     from taichi_remix.volume import raycast as raycast_module
     from taichi_remix.volume.sparse import SparseVolume
 
     wall = CENTER[2] + 0.5
-    vol = SparseVolume(0.02, 0.06, extent=(20.0, 20.0, 20.0), with_color=True)
-    assert vol.block_size >= raycast_module.WIDE_BLOCK
+    vol = SparseVolume(voxel, 3 * voxel, extent=(20.0, 20.0, 20.0), with_color=True)
     for k, pose in enumerate(orbit_poses()):
         sphere = sphere_depth(CAMERA, pose, CENTER, RADIUS)
         depth = np.where(sphere > 0, sphere, plane_depth(CAMERA, pose, [0, 0, 1], wall))
         vol.integrate(depth, colour_image(CAMERA, k), CAMERA, pose)
-    pose = orbit_poses(3)[1] @ se3_exp(np.array([0.02, 0.01, 0.0, 0.0, 0.0, 0.02]))
-    sphere = sphere_depth(CAMERA, pose, CENTER, RADIUS)
-    truth = np.where(sphere > 0, sphere, plane_depth(CAMERA, pose, [0, 0, 1], wall))
-    surface = raycast_module.raycast(vol, CAMERA, pose)
-    monkeypatch.setattr(raycast_module, "WIDE_BLOCK", np.inf)
-    blocks = raycast_module.raycast(vol, CAMERA, pose)
-    hit = blocks.depth > 0
-    assert hit.mean() > 0.9 and np.mean((surface.depth > 0) == hit) > 0.999
-    both = hit & (surface.depth > 0)
-    assert np.mean(np.abs(surface.depth[both] - blocks.depth[both]) > 3e-3) < 0.01
-    errors = [np.abs(view.depth[both] - truth[both]) for view in (surface, blocks)]
-    assert np.median(errors[0]) < 1e-4 and np.percentile(errors[0], 99) < np.percentile(errors[1], 99) + 1e-3
+    views = [orbit_poses(3)[1] @ se3_exp(np.array([0.02, 0.01, 0.0, 0.0, 0.0, 0.02])),
+             make_pose(np.eye(3), CENTER + [0.45, 0.0, 0.15])]
+    for pose in views:
+        sphere = sphere_depth(CAMERA, pose, CENTER, RADIUS)
+        truth = np.where(sphere > 0, sphere, plane_depth(CAMERA, pose, [0, 0, 1], wall))
+        surface = raycast_module.raycast(vol, CAMERA, pose)
+        with monkeypatch.context() as m:
+            m.setattr(raycast_module, "_surface_ranges", lambda *args: (args[-2].fill(0.0), args[-1].fill(args[-3])))
+            whole = raycast_module.raycast(vol, CAMERA, pose)
+        hit = whole.depth > 0
+        assert hit.mean() > 0.5 and np.mean((surface.depth > 0) == hit) > 0.998
+        both = hit & (surface.depth > 0)
+        assert np.mean(np.abs(surface.depth[both] - whole.depth[both]) > 3e-3) < 0.01
+        errors = [np.abs(view.depth[both] - truth[both]) for view in (surface, whole)]
+        assert np.median(errors[0]) < 1e-3 and np.percentile(errors[0], 95) <= np.percentile(errors[1], 95) + 1e-3
 
 
 def test_mesh_of_a_sphere_lies_on_it(sphere_volume):

@@ -93,6 +93,13 @@ def _set_touched(vol: ti.template(), coords: ti.types.ndarray()):
         vol._touched[k] = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]])
 
 
+@ti.kernel
+def _set_listed(vol: ti.template(), coords: ti.types.ndarray()):
+    for k in range(coords.shape[0]):
+        vol.listed[k] = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]])
+    vol.n_listed[None] = coords.shape[0]
+
+
 def export_blocks(vol: "SparseVolume", raw: bool = False) -> BlockData:
     """Copy every allocated block of ``vol`` to numpy, sorted by world block coordinate.
 
@@ -128,3 +135,4 @@ def write_blocks(vol: "SparseVolume", blocks: BlockData, frame_id: int) -> None:
     color = blocks.color if blocks.color is not None else np.zeros((1, BLOCK, BLOCK, BLOCK, 3), np.float32)
     _write_blocks(vol, blocks.coords, blocks.tsdf, blocks.weight, color,
                   blocks.color_weight if blocks.color_weight is not None else dummy, frame_id)
+    _set_listed(vol, blocks.coords)

@@ -76,16 +76,25 @@ class MovingVolume(SparseVolume):
 
     @ti.kernel
     def _collect_leaving(self, new_lo: ti.types.ndarray()):
+        """Move the listed blocks outside the window at ``new_lo`` to ``_leaving``; keep the others listed."""
+        ti.loop_config(serialize=True)  # compacts the list in place
         size = self._window_size[None]
         target = ti.Vector([new_lo[0], new_lo[1], new_lo[2]])
-        for b in ti.grouped(self.fields.block_snode):
-            rel = self.window_block(b) - target
-            if not ((rel >= 0).all() and (rel < size).all()):
-                k = ti.atomic_add(self._n_leaving[None], 1)
-                if k < self._leaving.shape[0]:
-                    self._leaving[k] = b
+        kept = 0
+        for k in range(self.n_listed[None]):
+            block = self.listed[k]
+            rel = block - target
+            if (rel >= 0).all() and (rel < size).all():
+                self.listed[kept] = block
+                kept += 1
+            else:
+                j = self._n_leaving[None]
+                if j < self._leaving.shape[0]:
+                    self._leaving[j] = block
+                self._n_leaving[None] = j + 1
+        self.n_listed[None] = kept
 
     @ti.kernel
     def _free_leaving(self, n: ti.i32):
         for k in range(n):
-            ti.deactivate(self.fields.block_snode, self._leaving[k])
+            ti.deactivate(self.fields.block_snode, self._leaving[k] & (self.ring_blocks - 1))

@@ -1,24 +1,20 @@
 """Ray casting a volume: depth, RGB and normals seen from a pose, by sphere tracing the TSDF.
 
-Rays march only where blocks are: a first pass projects every allocated block into a coarse image of
-:data:`TILE` x :data:`TILE` pixel tiles and keeps, per tile, the nearest and farthest depth of the
-blocks seen there (Open3D's ``VoxelBlockGrid.ray_cast`` estimates the same range). A ray starts at its
-tile's nearest depth and stops after the farthest; a tile without blocks casts no ray. Marching the
-space in front of the first block half a block per step had taken a third of a 640x480 cast. In free
-space (the nearest voxel at TSDF 1) a step reads that voxel alone; nearer the surface it reads the
-trilinear TSDF without its gradient (:func:`~.query.trilinear_value`), and steps as Open3D does, by the
-TSDF times the truncation and at least a voxel. Gradient and colour are read once, at the hit. A
-march on nearest voxels only was slower on noisy frames: their sign changes bracket no trilinear zero,
-and the rays march on. 30 frames of the 640x480 room (Kinect noise) at 1 cm: 168 -> 84 ms a cast,
-depth within 0.11 mm (median) and 2.1 mm (99th percentile) of the earlier cast's, 0.1 % fewer hits.
+Rays march only near surfaces: a first pass (:func:`_surface_ranges`) reads the allocated blocks' voxels
+and keeps, per :data:`TILE` x :data:`TILE` pixel tile, the range of depths where its rays can meet a zero
+crossing: every 2x2x2 voxel group holding an observed voxel behind a surface (TSDF <= 0) covers the tiles
+and depths within reach of it. A ray starts at its tile's nearest depth and stops after the farthest; a
+tile without such voxels casts no ray. Bounding each block by its corners instead (Open3D's
+``VoxelBlockGrid.ray_cast`` estimates that range) started rays on average 35 cm in front of the first
+allocated block at 2 cm voxels, and half of a ray's 17 steps crossed unallocated space; from the voxels
+rays take 8.5 steps. 30 frames of the 640x480 room (Kinect noise): 78 -> 68 ms a cast at 2 cm, 81 -> 77
+ms at 1 cm (the range pass takes 8 ms more than the corners' there), 0.01 % more hits.
 
-A block's corners bound its surface loosely when blocks are wide: at 2 cm voxels a ray started on
-average 35 cm in front of the first allocated block, and 17 steps per ray were half spent crossing
-unallocated space. From :data:`~.sparse.WIDE_BLOCK` up, the range pass reads the voxels instead
-(:func:`_surface_ranges`): every 2x2x2 group holding an observed voxel behind a surface covers the tiles
-and depths that a crossing reading it can reach, and rays start within a few voxels of the surface
-(8.5 steps per ray). Same 30 frames at 2 cm: 78 -> 68 ms a cast, 0.01 % more hits; at 1 cm reading
-every voxel (18 against 11 ms) costs what the shorter march saves.
+In free space (the nearest voxel at TSDF 1) a step reads that voxel alone; nearer the surface it reads
+the trilinear TSDF without its gradient (:func:`~.query.trilinear_value`), and steps as Open3D does, by
+the TSDF times the truncation and at least a voxel. Gradient and colour are read once, at the hit. A
+march on nearest voxels only was slower on noisy frames: their sign changes bracket no trilinear zero,
+and the rays march on (the trilinear march took a 1 cm cast from 168 to 84 ms).
 """
 
 from dataclasses import dataclass
@@ -27,9 +23,9 @@ import numpy as np
 import taichi as ti
 
 from ..geometry import Intrinsics
-from .query import nearest_voxel, trilinear, trilinear_value
 from .layout import BLOCK
-from .sparse import WIDE_BLOCK, SparseVolume
+from .query import nearest_voxel, trilinear, trilinear_value
+from .sparse import SparseVolume
 
 TILE = 8
 """Pixels per side of the tiles whose depth range the blocks bound."""
@@ -67,33 +63,6 @@ def _cover(z_lo: ti.template(), z_hi: ti.template(), umin, umax, vmin, vmax, lo,
 
 
 @ti.kernel
-def _block_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32,
-                  near: ti.f32, far: ti.f32, z_lo: ti.types.ndarray(), z_hi: ti.types.ndarray()):
-    """Per tile, the depth range [z_lo, z_hi] of the allocated blocks whose projection covers it (z_lo > z_hi
-    where none does). A block counts one voxel beyond its faces: a trilinear sample there reads it."""
-    R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
-    o = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
-    for b in ti.grouped(vol.fields.block_snode):
-        corner = vol.window_block(b) * vol.block_size - vol.voxel_size
-        side = vol.block_size + 2 * vol.voxel_size
-        zmin, zmax = far, 0.0
-        umin, umax, vmin, vmax = 1e9, -1e9, 1e9, -1e9
-        for c in ti.static(range(8)):
-            p = R.transpose() @ (corner + side * ti.Vector([c & 1, (c >> 1) & 1, (c >> 2) & 1]) - o)
-            zmin = ti.min(zmin, p.z)
-            zmax = ti.max(zmax, p.z)
-            if p.z > 1e-6:
-                u = fx * p.x / p.z + cx
-                v = fy * p.y / p.z + cy
-                umin, umax = ti.min(umin, u), ti.max(umax, u)
-                vmin, vmax = ti.min(vmin, v), ti.max(vmax, v)
-        if zmax >= near and zmin <= far:
-            if zmin <= 1e-6:  # partly behind the camera: its corners do not bound its projection
-                umin, umax, vmin, vmax = -1e9, 1e9, -1e9, 1e9
-            _cover(z_lo, z_hi, umin, umax, vmin, vmax, ti.max(zmin, near), zmax)
-
-
-@ti.kernel
 def _surface_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32, cx: ti.f32,
                     cy: ti.f32, near: ti.f32, far: ti.f32, z_lo: ti.types.ndarray(), z_hi: ti.types.ndarray()):
     """Per tile, a depth range [z_lo, z_hi] that holds every zero crossing its rays can meet: each 2x2x2 voxel
@@ -102,11 +71,10 @@ def _surface_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy
     the corner within 0.87 of the group's centre), with a voxel to spare in depth."""
     R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     o = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
-    f = ti.max(fx, fy)
     reach = GROUP_REACH * vol.voxel_size
     margin = reach + vol.voxel_size
-    for b in ti.grouped(vol.fields.block_snode):
-        origin = vol.window_block(b) * BLOCK
+    for k in range(vol.n_listed[None]):
+        origin = vol.listed[k] * BLOCK
         base = vol.slot(origin)
         p0 = R.transpose() @ (origin * vol.voxel_size - o)
         step = R.transpose() * vol.voxel_size
@@ -118,14 +86,17 @@ def _surface_ranges(vol: ti.template(), pose: ti.types.ndarray(), fx: ti.f32, fy
                     inside = 1
             if inside:
                 p = p0 + step @ (ti.Vector([gi, gj, gl]) * 2.0 + 0.5)
-                if p.norm() + margin >= near and p.z - margin <= far:  # else no crossing within [near, far]
+                # No crossing in front of the camera, or none within [near, far] along a ray: nothing to cover.
+                if p.z + margin > 0 and p.norm() + margin >= near and p.z - margin <= far:
                     umin, umax, vmin, vmax = -1e9, 1e9, -1e9, 1e9  # near the camera plane: every tile
                     if p.z > 2.0 * reach:
-                        r = f * reach / (p.z - reach)  # pixels
+                        # A point within `reach` of p projects within this many pixels of p's projection.
                         u = fx * p.x / p.z + cx
                         v = fy * p.y / p.z + cy
-                        umin, umax, vmin, vmax = u - r, u + r, v - r, v + r
-                    _cover(z_lo, z_hi, umin, umax, vmin, vmax, p.z - margin, p.z + margin)
+                        ru = reach * (fx + ti.abs(u - cx)) / (p.z - reach)
+                        rv = reach * (fy + ti.abs(v - cy)) / (p.z - reach)
+                        umin, umax, vmin, vmax = u - ru, u + ru, v - rv, v + rv
+                    _cover(z_lo, z_hi, umin, umax, vmin, vmax, ti.max(p.z - margin, 0.0), p.z + margin)
 
 
 @ti.kernel
@@ -206,7 +177,6 @@ def raycast(vol: SparseVolume, intrinsics: Intrinsics, pose: np.ndarray, near: f
     z_hi = np.zeros(tiles, np.float32)
     pose32 = np.ascontiguousarray(pose, dtype=np.float32)
     k = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
-    ranges = _surface_ranges if vol.block_size >= WIDE_BLOCK - 1e-9 else _block_ranges
-    ranges(vol, pose32, *k, near, far, z_lo, z_hi)
+    _surface_ranges(vol, pose32, *k, near, far, z_lo, z_hi)
     _raycast_kernel(vol, pose32, *k, near, far, z_lo, z_hi, depth, rgb, normals)
     return RayCast(depth, rgb, normals)

@@ -141,13 +141,18 @@ class SparseVolume:
         """Blocks this volume may allocate (Taichi crashes beyond TREE_BYTES in one sparse tree)."""
         pooled = nearest_codes and self.ring_blocks <= TABLE_MAX_RING
         self.pooled_codes = pooled
-        layout = (self.ring_blocks, with_color, nearest_codes, self.capacity if pooled else 0, MAX_TOUCHED_BLOCKS)
+        layout = (self.ring_blocks, with_color, nearest_codes, self.capacity if pooled else 0, MAX_TOUCHED_BLOCKS,
+                  self.capacity)
         storage, reused = reuse(self, ("volume", *layout), lambda: VolumeStorage.allocate(*layout))
         self.fields = storage.fields
         self.code_pool = storage.code_pool
         """The nearest codes of a small ring (a moving window), found through a block table."""
         self._window_lo, self._window_size = storage.window_lo, storage.window_size
         self._touched, self._n_touched, self._n_new = storage.touched, storage.n_touched, storage.n_new
+        self.listed, self.n_listed = storage.listed, storage.n_listed
+        """Every allocated block's world coordinate (the first ``n_listed[None]``), in no order: a kernel over
+        all blocks loops over them (a struct-for over a fine volume's tree first spent 10 ms listing 4000
+        blocks of 1 cm voxels)."""
         self.window_blocks = tuple(min(w, self.ring_blocks) for w in window)
         self._window_size[None] = self.window_blocks
         self.set_window_lo(tuple(-(w // 2) for w in self.window_blocks))
@@ -258,6 +263,10 @@ class SparseVolume:
         self._last_touched = n
         return n
 
+    def listed_blocks(self) -> np.ndarray:
+        """[n, 3] world coordinates of the allocated blocks, in no order (:attr:`listed`)."""
+        return self.listed.to_numpy()[: int(self.n_listed[None])]
+
     def last_touched(self) -> np.ndarray:
         """[n, 3] world block coordinates the last :meth:`integrate` call updated."""
         return self._touched.to_numpy()[: self._last_touched]
@@ -297,6 +306,9 @@ class SparseVolume:
                                 old = ti.atomic_max(self.fields.stamp[bslot], frame_id)
                             if old == 0:  # never stamped: this frame allocated the block
                                 ti.atomic_add(self._n_new[None], 1)
+                                j = ti.atomic_add(self.n_listed[None], 1)
+                                if j < self.listed.shape[0]:
+                                    self.listed[j] = block
                             if old != frame_id:
                                 k = ti.atomic_add(self._n_touched[None], 1)
                                 if k < MAX_TOUCHED_BLOCKS:
@@ -426,5 +438,6 @@ class SparseVolume:
         for node in reversed(self.fields.pointer_snodes):
             node.deactivate_all()
         self._allocated = 0
+        self.n_listed[None] = 0
         if self.code_pool is not None:
             self.code_pool.clear()

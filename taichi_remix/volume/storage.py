@@ -41,17 +41,21 @@ class VolumeStorage:
     """The blocks the last frame touched."""
     n_touched: ti.Field
     n_new: ti.Field
+    listed: ti.Field
+    """Every allocated block's world coordinate, in no order (kernels over all blocks loop over it)."""
+    n_listed: ti.Field
 
     @classmethod
     def allocate(cls, ring_blocks: int, with_color: bool, nearest_codes: bool, code_pool_capacity: int,
-                 max_touched: int) -> "VolumeStorage":
-        """New fields; the nearest codes go to a :class:`CodePool` of that capacity when it is not 0."""
+                 max_touched: int, max_blocks: int) -> "VolumeStorage":
+        """New fields for at most ``max_blocks`` blocks; the nearest codes go to a :class:`CodePool` of that
+        capacity when ``code_pool_capacity`` is not 0."""
         pooled = nearest_codes and code_pool_capacity > 0
         return cls(allocate_fields(ring_blocks, with_color, nearest_codes and not pooled),
                    CodePool(ring_blocks, code_pool_capacity) if pooled else None,
                    ti.Vector.field(3, ti.i32, shape=()), ti.Vector.field(3, ti.i32, shape=()),
                    ti.Vector.field(3, ti.i32, shape=max_touched), ti.field(ti.i32, shape=()),
-                   ti.field(ti.i32, shape=()))
+                   ti.field(ti.i32, shape=()), ti.Vector.field(3, ti.i32, shape=max_blocks), ti.field(ti.i32, shape=()))
 
 _FREE: dict[Hashable, list] = {}
 _LOCK = threading.Lock()
