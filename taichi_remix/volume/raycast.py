@@ -7,8 +7,10 @@ and depths within reach of it. A ray starts at its tile's nearest depth and stop
 tile without such voxels casts no ray. Bounding each block by its corners instead (Open3D's
 ``VoxelBlockGrid.ray_cast`` estimates that range) started rays on average 35 cm in front of the first
 allocated block at 2 cm voxels, and half of a ray's 17 steps crossed unallocated space; from the voxels
-rays take 8.5 steps. 30 frames of the 640x480 room (Kinect noise): 78 -> 68 ms a cast at 2 cm, 81 -> 77
-ms at 1 cm (the range pass takes 8 ms more than the corners' there), 0.01 % more hits.
+rays take 8.5 steps. The pass loops over the volume's block list (:attr:`~.sparse.SparseVolume.listed`),
+not a struct-for over the tree (whose listing took 10 ms at 1 cm). 30 frames of the 640x480 room (Kinect
+noise), one process: 89-90 -> 77-78 ms a cast at 1 cm, 78 -> 68-69 ms at 2 cm; 0.24 % of the pixels change
+from hit to miss or back, along depth edges, as many each way and as close to the frame's depth.
 
 In free space (the nearest voxel at TSDF 1) a step reads that voxel alone; nearer the surface it reads
 the trilinear TSDF without its gradient (:func:`~.query.trilinear_value`), and steps as Open3D does, by
