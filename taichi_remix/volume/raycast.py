@@ -30,7 +30,7 @@ from .query import nearest_voxel, trilinear, trilinear_value
 from .sparse import SparseVolume
 
 TILE = 8
-"""Pixels per side of the tiles whose depth range the blocks bound."""
+"""Pixels per side of the tiles whose depth range the surface voxels bound."""
 
 GROUP_REACH = 2.61
 """Voxels from a 2x2x2 group's centre within which a zero crossing that reads one of its voxels lies."""
