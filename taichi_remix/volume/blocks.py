@@ -88,12 +88,6 @@ def _write_blocks(vol: ti.template(), coords: ti.types.ndarray(), tsdf: ti.types
 
 
 @ti.kernel
-def _set_touched(vol: ti.template(), coords: ti.types.ndarray()):
-    for k in range(coords.shape[0]):
-        vol._touched[k] = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]])
-
-
-@ti.kernel
 def _set_listed(vol: ti.template(), coords: ti.types.ndarray()):
     for k in range(coords.shape[0]):
         vol.listed[k] = ti.Vector([coords[k, 0], coords[k, 1], coords[k, 2]])
@@ -128,11 +122,10 @@ def write_blocks(vol: "SparseVolume", blocks: BlockData, frame_id: int) -> None:
     n = len(blocks.coords)
     if not n:
         return
+    _set_listed(vol, blocks.coords)
     if vol.code_pool is not None:
-        _set_touched(vol, blocks.coords)
-        vol.code_pool.assign(vol._touched, n)
+        vol.code_pool.assign(vol.listed, n)
     dummy = np.zeros((1, BLOCK, BLOCK, BLOCK), np.float32)
     color = blocks.color if blocks.color is not None else np.zeros((1, BLOCK, BLOCK, BLOCK, 3), np.float32)
     _write_blocks(vol, blocks.coords, blocks.tsdf, blocks.weight, color,
                   blocks.color_weight if blocks.color_weight is not None else dummy, frame_id)
-    _set_listed(vol, blocks.coords)
