@@ -404,9 +404,10 @@ class _Worker:
             return
         self.online_map.frontend_idle = True
         try:
-            while not self.cond.wait_for(ready, timeout=WAIT_REPORT_S):
-                if on_mapping is not None:
-                    on_mapping(self.online_map.activity)
+            with section("waiting for mapping"):
+                while not self.cond.wait_for(ready, timeout=WAIT_REPORT_S):
+                    if on_mapping is not None:
+                        on_mapping(self.online_map.activity)
         finally:
             self.online_map.frontend_idle = False
             if on_mapping is not None:

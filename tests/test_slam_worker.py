@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from small_runs import SMALL_MAPPING, SMALL_SEARCH
 
+from taichi_remix.profiling import PROFILE
 from taichi_remix.slam import _Worker
 
 
@@ -101,10 +102,13 @@ def test_while_the_frontend_waits_mapping_may_use_every_thread_and_says_what_it_
     mapping = WarmingMapping()
     worker = _Worker(mapping, max_lead=2)
     heard = []
+    PROFILE.reset()
     for i in range(3):
         worker.submit(_frame(i), np.eye(4), None, heard.append)
         time.sleep(0.25)  # the frontend tracks a frame; the third submit then waits for the warm-up
     worker.close(heard.append)
+    waited = PROFILE.seconds["waiting for mapping"]  # the profile shows the frontend's waits
+    assert 1.2 - 0.5 - 0.1 <= waited <= 1.2 and PROFILE.calls["waiting for mapping"] >= 1
     said = [str(a) for a in heard if a is not None]
     assert said and all(s.startswith("warm-up ") and s.endswith("/12") for s in said)
     assert heard[-1] is None  # the wait ended
