@@ -8,8 +8,17 @@ so that both see the same machine load: ``reference`` is the PyTorch hash grid (
 last step of each (they agree to float rounding) and peak memory; ``--profile`` adds the torch
 profiler's top operators of one step of each.
 
+``--beside-frontend MS`` then times our step on one torch thread (as the worker runs it beside tracking)
+alone and beside a stand-in for the frontend: a thread that holds the Taichi lock and launches Taichi
+kernels of about MS milliseconds back to back, handing the lock over every ``--handover-every`` kernels
+(as the tracker does between its search iterations). Taichi holds the GIL while a kernel runs, so the step
+then waits for the GIL after each of its torch operations and for the lock at each of its Taichi calls:
+the ratio to the step alone, beside the ratio the cores alone would give, says how much the GIL and the
+lock cost the worker.
+
     python bench/mapping_step.py --threads 2
     python bench/mapping_step.py --preset lite --rounds 5 --profile
+    python bench/mapping_step.py --preset lite --rounds 2 --beside-frontend 3
 """
 
 import argparse
@@ -29,6 +38,9 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=6, help="alternating rounds")
     ap.add_argument("--steps", type=int, default=4, help="steps per variant per round")
     ap.add_argument("--profile", action="store_true", help="print the top operators of one step of each")
+    ap.add_argument("--beside-frontend", type=float, default=0.0, metavar="MS",
+                    help="also time our step on 1 thread beside a stand-in frontend of MS ms Taichi kernels")
+    ap.add_argument("--handover-every", type=int, default=5, help="kernels of the stand-in between lock handovers")
     args = ap.parse_args()
 
     from taichi_remix.backend import init_backend
@@ -88,6 +100,84 @@ def main() -> None:
             with profile(activities=[ProfilerActivity.CPU]) as prof:
                 mapper.step()
             print(f"\n{name}: one step\n" + prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+    if args.beside_frontend > 0:
+        beside_frontend(mappers["ours"], args)
+
+
+def _stand_in_kernel(target_ms: float):
+    """A compute-bound Taichi kernel of about ``target_ms`` milliseconds on the current threads."""
+    import time
+
+    import taichi as ti
+
+    out = ti.field(ti.f32, shape=4096)
+
+    @ti.kernel
+    def spin(n: ti.i32):
+        for i in range(4096):
+            s = 0.0
+            for j in range(n):
+                s = ti.sin(s + j * 1e-4)
+            out[i] = s
+
+    def timed(n: int) -> float:
+        spin(n)
+        ti.sync()
+        t0 = time.perf_counter()
+        spin(n)
+        ti.sync()
+        return 1e3 * (time.perf_counter() - t0)
+
+    n = 64
+    while True:
+        ms = timed(n)
+        if ms >= 0.8 * target_ms or n >= 1 << 24:
+            return spin, n, ms
+        n = int(n * min(8.0, target_ms / max(ms, 1e-3))) + 1
+
+
+def beside_frontend(mapper, args) -> None:
+    """Our step on one torch thread alone, then beside a thread that launches Taichi kernels under the
+    Taichi lock (the frontend's pattern), alternating; prints both medians and the ratio."""
+    import threading
+    import time
+
+    from taichi_remix.backend import TAICHI_LOCK
+
+    spin, n, kernel_ms = _stand_in_kernel(args.beside_frontend)
+    mapper.threads = 1
+    alone, beside, launched = [], [], []
+
+    def frontend(stop: threading.Event) -> None:
+        count, t0 = 0, time.perf_counter()
+        with TAICHI_LOCK:
+            while not stop.is_set():
+                for _ in range(args.handover_every):
+                    spin(n)
+                    count += 1
+                TAICHI_LOCK.handover()
+        launched.append(count / (time.perf_counter() - t0))
+
+    for _ in range(args.rounds):
+        for _ in range(args.steps):
+            mapper.step()
+            alone.append(mapper.step_ms[-1])
+        stop = threading.Event()
+        thread = threading.Thread(target=frontend, args=(stop,))
+        thread.start()
+        try:
+            for _ in range(args.steps):
+                mapper.step()
+                beside.append(mapper.step_ms[-1])
+        finally:
+            stop.set()
+            thread.join()
+    a, b = statistics.median(alone), statistics.median(beside)
+    print(f"\nour step on 1 torch thread, {args.rounds} alternating rounds of {args.steps} steps; stand-in frontend: "
+          f"{kernel_ms:.1f} ms Taichi kernels on {args.threads} threads, the lock handed over every "
+          f"{args.handover_every} ({statistics.median(launched):.0f} kernels/s while the step ran)")
+    print(f"  alone {a:.0f} ms, beside the frontend {b:.0f} ms: {b / a:.1f}x (the cores alone: at most "
+          f"{(args.threads + 1) / 2:.1f}x for {args.threads} + 1 busy threads on 2 cores)")
 
 
 if __name__ == "__main__":
