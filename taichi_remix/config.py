@@ -80,7 +80,15 @@ class TrackingConfig:
     see the motions a depth fit cannot (a textured floor under walls beyond the sensor's precision: a
     sideways shift and a yaw the TSDF fit of the deep hall could not tell apart)."""
     coarse_stage_level: float = 0.5
-    """Search the coarse grid first when the start pose fits this far from the noise floor towards 1."""
+    """Search the coarse grid too when the start pose or the result fits this far from the noise floor
+    towards 1."""
+    settled_level: float = 0.1
+    """... except when only the start fits that badly and the result already fits within this level of the
+    noise floor (once there is one): the fine search then found the surface. On the noise-free deep hall
+    fast motion left 51 of 120 starts above the coarse stage's level with results at 0.07-0.15 (the floor
+    0.09), and the coarse stage found the same poses at 74 ms a frame; the wrong results it exists for
+    (a search from 5 cm off, tests/test_tracking_tracker.py) fit at 0.33-0.40 with the floor at 0.06.
+    0: every bad start searches the coarse grid too."""
     coarse_iterations: int = 10
     """Iterations of that coarse-grid stage (0 = never)."""
     coarse_init_search_size: float = 0.05

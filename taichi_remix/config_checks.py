@@ -74,6 +74,7 @@ RANGES: dict[str, Range] = {
     "tracking.refine_iterations": at_least(0, 10_000),
     "tracking.photometric_weight": Range(0.0, 1e6),
     "tracking.coarse_stage_level": FRACTION,
+    "tracking.settled_level": FRACTION,
     "tracking.coarse_iterations": at_least(0, 10_000),
     "tracking.coarse_init_search_size": positive(1.0),
     "tracking.coarse_scale_coefficient": Range(0.0, 100.0),

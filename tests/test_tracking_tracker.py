@@ -105,6 +105,45 @@ def test_a_5cm_5deg_offset_is_recovered_within_5mm_and_half_a_degree(tmp_path):
     assert errors[:, 0].max() < 0.005 and errors[:, 1].max() < 0.5
 
 
+@pytest.mark.parametrize("settled_level", [0.1, 0.0])
+def test_a_bad_start_whose_result_settles_at_the_noise_floor_skips_the_coarse_stage(tmp_path, monkeypatch,
+                                                                                    settled_level):
+    """Fast motion leaves the start above the coarse stage's level while the fine search finds the surface
+    (the noise-free deep hall: 51 of 120 frames, the coarse stage finding the same poses); with
+    ``settled_level`` 0 every bad start searches the coarse grid too."""
+    from taichi_remix.tracking.points import FramePoints
+    from taichi_remix.tracking.tracker import Check, Tracker
+    from taichi_remix.volume.coarse import CoarseGrid
+    from taichi_remix.volume.moving import MovingVolume
+
+    frame = open_sequence(generate(tmp_path / "room", frames=1, width=320, height=240))[0]
+    cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[3072, 1024, 512]",
+                                                    f"tracking.settled_level={settled_level}"])
+    volume = MovingVolume(cfg.moving_volume, frame.gt_pose[:3, 3])
+    volume.integrate(frame.depth, frame.rgb, frame.intrinsics, frame.gt_pose)
+    coarse = CoarseGrid(cfg.coarse)
+    coarse.integrate(0, frame.depth, frame.rgb, frame.intrinsics, frame.gt_pose)
+    tracker = Tracker(cfg.tracking, template_cache=tmp_path)
+    assert tracker.track(frame, volume, frame.gt_pose, coarse=coarse.volume).ok  # the noise floor
+    start = frame.gt_pose.copy()
+    start[:3, 3] += start[:3, :3] @ np.array([0.0, 0.0, 0.02])  # 2 cm along the view
+    points = FramePoints(frame.depth, frame.intrinsics, tracker.point_filter)
+    check = Check(points.sample(cfg.tracking.check_stride, 0), tracker.point_filter)
+    assert check.fitness(volume, start)[0] > tracker.threshold(cfg.tracking.coarse_stage_level)  # a bad start
+    coarse_searches = []
+    search = Tracker._search
+
+    def spy(self, *args, interpolate=False, **kwargs):
+        coarse_searches.extend([1] if interpolate else [])
+        return search(self, *args, interpolate=interpolate, **kwargs)
+
+    monkeypatch.setattr(Tracker, "_search", spy)
+    result = tracker.track(frame, volume, start, coarse=coarse.volume)
+    assert result.ok and pose_error(result.pose, frame.gt_pose)[0] < 0.002
+    assert result.fitness <= tracker.threshold(0.1)
+    assert bool(coarse_searches) == (settled_level == 0)
+
+
 def test_a_frame_without_depth_is_flagged(sequence, tmp_path):
     from taichi_remix.io.frame import Frame
     from taichi_remix.tracking.tracker import Tracker

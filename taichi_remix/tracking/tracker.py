@@ -138,8 +138,9 @@ class Tracker:
         """Estimate the camera-to-world pose of ``frame``, starting from ``init_pose``.
 
         The search runs against the fine volume and is refined by Gauss-Newton steps. When ``coarse``
-        (the coarse grid) is given and the start or that result fits worse than the coarse-stage
-        threshold, the search also runs ``coarse_iterations`` against the coarse grid from the start,
+        (the coarse grid) is given and that result fits worse than the coarse-stage threshold, or the start
+        does while the result has not settled near the noise floor (``settled_level``), the search also
+        runs ``coarse_iterations`` against the coarse grid from the start,
         whose wide truncation still sees offsets the fine band cannot, then the fine search again; the
         better of the two results is kept. A result that costs more than the start gives way to the
         start. Both comparisons use the refinement's cost (the TSDF term, plus the grey-level term when
@@ -163,7 +164,10 @@ class Tracker:
         pose, size, iterations = self._fine(points, check, volume, start, start_fit)
         fitness, count, _ = check.fitness(volume, pose)
         trigger = self.threshold(cfg.coarse_stage_level)
-        if coarse is not None and cfg.coarse_iterations > 0 and not max(start_fit[0], fitness) <= trigger:
+        settled = (cfg.settled_level > 0 and self.noise_floor() is not None
+                   and fitness <= self.threshold(cfg.settled_level))
+        bad_start = not start_fit[0] <= trigger and not settled
+        if coarse is not None and cfg.coarse_iterations > 0 and (bad_start or not fitness <= trigger):
             # The start or the result fits badly: search the coarse grid from the start, then the fine volume
             # again, and keep the better result (a coarse result taken unseen pulled fast frames 5-7 cm off).
             moved, _, coarse_its = self._search(points, check, coarse, start, cfg.coarse_init_search_size,
