@@ -76,19 +76,26 @@ def test_the_search_stops_once_it_stops_gaining_without_losing_accuracy(sequence
     assert runs[True][:, 1].mean() < runs[False][:, 1].mean() + 0.001  # within a millimetre of the full search
 
 
-def test_a_5cm_5deg_offset_is_recovered_within_5mm_and_half_a_degree(tmp_path):
-    from taichi_remix.geometry import so3_exp
+def _one_frame_map(tmp_path, overrides: list[str] = ()):
+    """One 320x240 room frame fused into a moving volume and the coarse grid at its true pose, and a
+    tracker with small templates: (frame, volume, coarse grid, tracker)."""
     from taichi_remix.tracking.tracker import Tracker
     from taichi_remix.volume.coarse import CoarseGrid
     from taichi_remix.volume.moving import MovingVolume
 
     frame = open_sequence(generate(tmp_path / "room", frames=1, width=320, height=240))[0]
-    cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[3072, 1024, 512]"])
+    cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[3072, 1024, 512]", *overrides])
     volume = MovingVolume(cfg.moving_volume, frame.gt_pose[:3, 3])
     volume.integrate(frame.depth, frame.rgb, frame.intrinsics, frame.gt_pose)
     coarse = CoarseGrid(cfg.coarse)
     coarse.integrate(0, frame.depth, frame.rgb, frame.intrinsics, frame.gt_pose)
-    tracker = Tracker(cfg.tracking, template_cache=tmp_path)
+    return frame, volume, coarse, Tracker(cfg.tracking, template_cache=tmp_path)
+
+
+def test_a_5cm_5deg_offset_is_recovered_within_5mm_and_half_a_degree(tmp_path):
+    from taichi_remix.geometry import so3_exp
+
+    frame, volume, coarse, tracker = _one_frame_map(tmp_path)
     rng = np.random.default_rng(1)
     errors = []
     for _ in range(4):
@@ -113,23 +120,15 @@ def test_a_bad_start_whose_result_settles_at_the_noise_floor_skips_the_coarse_st
     ``settled_level`` 0 every bad start searches the coarse grid too."""
     from taichi_remix.tracking.points import FramePoints
     from taichi_remix.tracking.tracker import Check, Tracker
-    from taichi_remix.volume.coarse import CoarseGrid
-    from taichi_remix.volume.moving import MovingVolume
 
-    frame = open_sequence(generate(tmp_path / "room", frames=1, width=320, height=240))[0]
-    cfg = load_config(config="synthetic", overrides=["tracking.pst_sizes=[3072, 1024, 512]",
-                                                    f"tracking.settled_level={settled_level}"])
-    volume = MovingVolume(cfg.moving_volume, frame.gt_pose[:3, 3])
-    volume.integrate(frame.depth, frame.rgb, frame.intrinsics, frame.gt_pose)
-    coarse = CoarseGrid(cfg.coarse)
-    coarse.integrate(0, frame.depth, frame.rgb, frame.intrinsics, frame.gt_pose)
-    tracker = Tracker(cfg.tracking, template_cache=tmp_path)
+    frame, volume, coarse, tracker = _one_frame_map(tmp_path, [f"tracking.settled_level={settled_level}"])
+    cfg = tracker.cfg
     assert tracker.track(frame, volume, frame.gt_pose, coarse=coarse.volume).ok  # the noise floor
     start = frame.gt_pose.copy()
     start[:3, 3] += start[:3, :3] @ np.array([0.0, 0.0, 0.02])  # 2 cm along the view
     points = FramePoints(frame.depth, frame.intrinsics, tracker.point_filter)
-    check = Check(points.sample(cfg.tracking.check_stride, 0), tracker.point_filter)
-    assert check.fitness(volume, start)[0] > tracker.threshold(cfg.tracking.coarse_stage_level)  # a bad start
+    check = Check(points.sample(cfg.check_stride, 0), tracker.point_filter)
+    assert check.fitness(volume, start)[0] > tracker.threshold(cfg.coarse_stage_level)  # a bad start
     coarse_searches = []
     search = Tracker._search
 
