@@ -262,8 +262,14 @@ class SystemConfig:
     """Run mapping in the tracking thread with fixed seeds (reproducible, slower)."""
     mapping_threads: int = 0
     """Torch threads of mapping and BA (0: 1 beside tracking, the backend's count when deterministic)."""
-    max_lead_frames: int = 30
-    """The tracker never runs more than this many frames ahead of the mapper."""
+    worker: Literal["process", "thread"] = "process"
+    """Where mapping runs beside the frontend (unless deterministic): a child process (it maps while the
+    frontend tracks) or a thread (sharing the GIL and the Taichi runtime with the frontend, which waits
+    for the warm-up; see :mod:`taichi_remix.mapping_process`)."""
+    max_lead_frames: int = 120
+    """The tracker never runs more than this many frames ahead of the mapper (the frames in between wait in
+    memory: about 250 MB at 640x480). With the mapping process a lead of 120 frames let the frontend track
+    through lite's warm-up on the 300-frame 640x480 room (4.33 against 3.86 frames/s with 30)."""
     checkpoint_every: int = 50
     """Write a resumable checkpoint every this many keyframes."""
     checkpoint_seconds: float = 120.0

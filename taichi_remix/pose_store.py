@@ -53,11 +53,12 @@ class PoseStore:
         """Whether frame ``index`` (its place in the sequence as read) becomes a keyframe when it is fused."""
         return index % self.keyframe_every == 0
 
-    def add(self, frame_index: int, tracked: np.ndarray) -> int:
-        """A new keyframe at its tracked pose (its corrected pose: that pose carried by :attr:`correction`);
-        returns its id."""
+    def add(self, frame_index: int, tracked: np.ndarray, pose: np.ndarray | None = None) -> int:
+        """A new keyframe at its tracked pose (its corrected pose: that pose carried by :attr:`correction`,
+        unless ``pose`` gives it); returns its id."""
         tracked = np.array(tracked, dtype=np.float64)
-        self.keyframes.append(Keyframe(int(frame_index), tracked, self.correction @ tracked))
+        pose = self.correction @ tracked if pose is None else np.array(pose, dtype=np.float64)
+        self.keyframes.append(Keyframe(int(frame_index), tracked, pose))
         self.version += 1
         return len(self.keyframes) - 1
 
@@ -79,6 +80,14 @@ class PoseStore:
         if seen:
             last = self.keyframes[seen - 1]
             self.correction = last.pose @ invert(last.tracked)
+
+    def mirror(self, poses: list[np.ndarray], correction: np.ndarray) -> None:
+        """Take another store's corrected poses of the first ``len(poses)`` keyframes and its correction
+        (the parent's copy of a mapping process's store, :mod:`~taichi_remix.mapping_process`)."""
+        for kf, pose in zip(self.keyframes, poses):
+            kf.pose = np.array(pose, dtype=np.float64)
+        self.correction = np.array(correction, dtype=np.float64)
+        self.version += 1
 
     def refined(self, frame_indices: np.ndarray, tracked: np.ndarray) -> np.ndarray:
         """Final poses [N, 4, 4] of frames with tracked poses [N, 4, 4]: each is kept relative to the latest

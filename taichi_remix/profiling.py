@@ -27,10 +27,11 @@ class Profile:
         self._lock = threading.Lock()
         self._local = threading.local()
 
-    def add(self, name: str, seconds: float) -> None:
+    def add(self, name: str, seconds: float, calls: int = 1) -> None:
+        """Count ``calls`` more calls of section ``name`` taking ``seconds`` in all."""
         with self._lock:
             self.seconds[name] = self.seconds.get(name, 0.0) + seconds
-            self.calls[name] = self.calls.get(name, 0) + 1
+            self.calls[name] = self.calls.get(name, 0) + calls
 
     @contextlib.contextmanager
     def section(self, name: str) -> Iterator[None]:

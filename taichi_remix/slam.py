@@ -4,14 +4,17 @@ map and adjusts the keyframe poses beside it.
 Frontend (the calling thread): :class:`~taichi_remix.pipeline.ExplicitPipeline` (tracking against the
 moving volume, fine and coarse fusion; or fusion at ground-truth poses). Backend:
 :class:`~taichi_remix.mapping.online.OnlineMap` (keyframes, mapping, BA, re-integration), run either inline
-after each frame (``system.deterministic``: one thread, reproducible) or in a worker thread fed through a
-queue. The frontend never runs more than ``system.max_lead_frames`` frames ahead of the oldest frame the
-worker has not finished, and it waits for the warm-up on the first keyframe, as an inline run does. While
-the frontend ran up to 30 frames ahead instead (the coarse grid the residual is learned over growing
-beneath the warm-up, which had one thread), the quick start's rendered colours came out 0.7-1.2 dB worse
-(PSNR 25.5-25.9 against 26.7 dB with ``max_lead_frames`` 1 or inline).
+after each frame (``system.deterministic``: one thread, reproducible), or beside the frontend
+(``system.worker``) in a child process (:class:`~taichi_remix.mapping_process.MappingProcess`, the default:
+it holds its own copy of the map, coarse grid included) or in a worker thread fed through a queue. The
+frontend never runs more than ``system.max_lead_frames`` frames ahead of the oldest frame the worker has
+not finished. With the thread worker it also waits for the warm-up on the first keyframe, as an inline
+run does: while it ran up to 30 frames ahead instead (the coarse grid the residual is learned over, shared
+with the frontend, growing beneath the warm-up), the quick start's rendered colours came out 0.7-1.2 dB
+worse (PSNR 25.5-25.9 against 26.7 dB with ``max_lead_frames`` 1 or inline). The process's coarse grid
+takes each keyframe only when mapping reaches it, so the frontend tracks on through the warm-up.
 
-Threads and Taichi: Taichi 1.7.4 is not thread-safe and holds the GIL while a kernel runs, so every
+Threads and Taichi (the thread worker): Taichi 1.7.4 is not thread-safe and holds the GIL while a kernel runs, so every
 Taichi call runs under :data:`~taichi_remix.backend.TAICHI_LOCK` (the frontend holds it for a whole
 frame and hands it over to a waiting worker between search iterations and before fusion; the coarse
 grid, which both threads use, takes it in its own methods and queries, and the hash grid's kernels take
@@ -54,6 +57,7 @@ from .errors import UserError
 from .io.atomic import atomic_path
 from .io.frame import Frame, Sequence
 from .io.read_ahead import read_ahead
+from .mapping_process import MappingProcess, load_map
 from .pipeline import ExplicitPipeline, TrackedFrame
 from .pose_source import PoseSource
 from .pose_store import PoseStore
@@ -128,6 +132,8 @@ class Reconstruction:
             self._t0 = time.perf_counter()
         t0 = time.perf_counter()
         correction = self.pose_store.correction  # the one BA's worker may replace meanwhile
+        if self.online_map is not None and self.threaded and self._worker is None:
+            self._worker = self._start_worker()  # before this frame is fused: the worker's copy starts here
         with TAICHI_LOCK:
             tracked = self.frontend.track_and_fuse(frame)
         self.frontend_s += time.perf_counter() - t0
@@ -136,15 +142,33 @@ class Reconstruction:
             keyframe = tracked.keyframe
             map_pose = correction @ tracked.pose if keyframe is None else self.pose_store.pose(keyframe)
             if self.threaded:
-                if self._worker is None:
-                    self._worker = _Worker(self.online_map, self.cfg.system.max_lead_frames)
-                warm_up = self.online_map.mapper is None  # this frame may start the warm-up
-                losses = self._worker.submit(frame, map_pose, keyframe, self.on_mapping)
-                if warm_up:  # the frontend waits for it (see the module note)
+                warm_up = isinstance(self._worker, _Worker) and self.online_map.mapper is None
+                losses = self._worker.submit(frame, map_pose, keyframe, tracked.pose, self.on_mapping)
+                if warm_up:  # this frame may have started it: the frontend waits for it (see the module note)
                     self._worker.drain(self.on_mapping)
             else:
                 losses = self.online_map.on_frame(frame, map_pose, keyframe)
         return Progress(tracked, frame, losses)
+
+    def _start_worker(self) -> "_Worker | MappingProcess":
+        lead = self.cfg.system.max_lead_frames
+        if self.cfg.system.worker == "thread":
+            return _Worker(self.online_map, lead)
+        return MappingProcess(self.online_map, self.pose_store, lead)
+
+    def _adopt(self, state: bytes) -> None:
+        """Take a mapping process's map (:meth:`MappingProcess.state`, :meth:`MappingProcess.finish`) as the
+        run's: its pose store and coarse grid replace the frontend's copies. The copies are let go first,
+        so that the map's coarse grid takes their Taichi fields (new fields would compile the grid's
+        kernels again: 2-3 s)."""
+        self.online_map = self.frontend.fusion.coarse = None
+        if isinstance(self._worker, MappingProcess):
+            self._worker.mirror = None
+        self.online_map = online_map = load_map(state)
+        self.pose_store = self.frontend.pose_store = online_map.poses
+        self.frontend.fusion.coarse = online_map.coarse
+        if isinstance(self._worker, MappingProcess):
+            self._worker.mirror, self._worker.pose_store = online_map, online_map.poses
 
     def run(self, frames: Iterable[Frame], progress: Callable[[Progress], None] | None = None,
             checkpoint: str | os.PathLike | None = None, should_stop: Callable[[], bool] | None = None,
@@ -246,6 +270,8 @@ class Reconstruction:
         if self._worker is not None:
             self._worker.drain(self.on_mapping)
         with section("checkpoint"):
+            if isinstance(self._worker, MappingProcess):
+                self._adopt(self._worker.state(self.on_mapping))
             return self._save(Path(path))
 
     def _save(self, path: Path) -> Path:
@@ -315,6 +341,12 @@ class Reconstruction:
         """Wait for mapping to take in every submitted frame (re-raising a worker failure), then run
         its final mapping steps (:meth:`~taichi_remix.mapping.online.OnlineMap.finish`); ``on_mapping``
         and ``should_stop`` as in :meth:`run`."""
+        if isinstance(self._worker, MappingProcess) and not self._finished:
+            self._finished = True  # the final pass runs in the process
+            try:
+                self._adopt(self._worker.finish(on_mapping, should_stop))
+            finally:
+                self.stop()
         if self._worker is not None:
             worker, self._worker = self._worker, None
             worker.close(on_mapping)
@@ -413,10 +445,11 @@ class _Worker:
             if on_mapping is not None:
                 on_mapping(None)
 
-    def submit(self, frame: Frame, map_pose: np.ndarray, keyframe: int | None,
+    def submit(self, frame: Frame, map_pose: np.ndarray, keyframe: int | None, tracked_pose: np.ndarray | None = None,
                on_mapping: Callable[[Activity | None], None] | None = None) -> dict[str, float] | None:
-        """Queue a frame (:meth:`OnlineMap.on_frame`'s arguments); block while the oldest unfinished frame is
-        ``max_lead`` frames behind it. Returns the losses the worker reported since the last call."""
+        """Queue a frame (:meth:`OnlineMap.on_frame`'s arguments; the tracked pose, which the pose store
+        shared with the frontend has); block while the oldest unfinished frame is ``max_lead`` frames behind
+        it. Returns the losses the worker reported since the last call."""
         self._raise()
         with self.cond:
             self.pending.append(frame.index)

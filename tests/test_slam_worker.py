@@ -104,7 +104,7 @@ def test_while_the_frontend_waits_mapping_may_use_every_thread_and_says_what_it_
     heard = []
     PROFILE.reset()
     for i in range(3):
-        worker.submit(_frame(i), np.eye(4), None, heard.append)
+        worker.submit(_frame(i), np.eye(4), None, on_mapping=heard.append)
         time.sleep(0.25)  # the frontend tracks a frame; the third submit then waits for the warm-up
     worker.close(heard.append)
     waited = PROFILE.seconds["waiting for mapping"]  # the profile shows the frontend's waits
@@ -118,8 +118,8 @@ def test_while_the_frontend_waits_mapping_may_use_every_thread_and_says_what_it_
 
 def test_a_threaded_run_tracks_its_second_frame_after_the_warm_up(tmp_path, monkeypatch,
                                                                   taichi_release_backend):
-    """The frontend waits for the first keyframe's warm-up, as an inline run does: running ahead, it grew
-    the coarse grid beneath the warm-up (the quick start's colours 0.7-1.2 dB worse)."""
+    """The thread worker has the frontend wait for the first keyframe's warm-up, as an inline run does:
+    running ahead, it grew the coarse grid beneath the warm-up (the quick start's colours 0.7-1.2 dB worse)."""
     import taichi_remix as tr
     from taichi_remix.mapping.mapper import Mapper
     from taichi_remix.synth import generate
@@ -133,7 +133,7 @@ def test_a_threaded_run_tracks_its_second_frame_after_the_warm_up(tmp_path, monk
     monkeypatch.setattr(Mapper, "step", slow_step)
     seq = tr.open_sequence(generate(tmp_path / "seq", frames=4, width=64, height=48))
     small = [item for item in SMALL_SEARCH + SMALL_MAPPING if item != "--set"]
-    cfg = tr.load_config("lite", "synthetic_exact", [*small, "mapping.warmup_iterations=8"])
+    cfg = tr.load_config("lite", "synthetic_exact", [*small, "mapping.warmup_iterations=8", "system.worker=thread"])
     recon = tr.Reconstruction(cfg, poses="gt")
     assert recon.threaded
     steps_when_tracked = []
