@@ -2,7 +2,7 @@
 frame-to-model pipeline, on the same frames in the same run.
 
 Each system runs in its own process with the same thread count: ``fuse --preset P --no-eval`` (the
-command a user runs, with its worker thread, warm-up and final mapping pass), and Open3D's dense-SLAM
+command a user runs, with its mapping process, warm-up and final mapping pass), and Open3D's dense-SLAM
 model as ``bench/track.py`` runs it (ray cast, point-to-plane odometry, integration at our voxel size),
 which also writes its mesh, twice: at its own default truncation (8 voxels; the headline row the ratios
 divide by) and at ours. Every run folder is then scored by ``taichi-remix eval`` with the same culling, so

@@ -3,7 +3,7 @@
 A synthetic room (Kinect-like noise) is rendered on the fly along its camera loop, which the camera walks
 several times over the run, and fed frame by frame to a :class:`~taichi_remix.slam.Reconstruction`:
 ``explicit`` is the frontend alone (tracking against the moving volume, the fine fusion volume, the
-coarse grid), ``lite`` the whole method with the lite preset (mapping and BA in the worker thread). Each
+coarse grid), ``lite`` the whole method with the lite preset (mapping and BA in the mapping process). Each
 path runs in its own process; every ``--every`` frames it records the resident memory (VmRSS) and the
 allocated blocks of each volume. Printed per path: RSS after the warm-up (the first ``--warmup`` frames),
 at the end, its growth per 1000 frames after the warm-up (least-squares slope), and the blocks; written:

@@ -9,7 +9,8 @@ adjustment has seen) is what carries newly tracked frames into the corrected map
 pose keeps it relative to the latest keyframe at or before it (:meth:`PoseStore.refined`).
 
 The tracking thread adds keyframes and reads the correction; the mapping thread corrects the keyframes
-it holds. Each write replaces a whole array, so a reader sees the old pose or the new one.
+it holds. Each write replaces a whole array, so a reader sees the old pose or the new one. A mapping
+process corrects its own copy, and the frontend's store takes its poses (:meth:`PoseStore.mirror`).
 """
 
 from collections.abc import Mapping
