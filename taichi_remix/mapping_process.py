@@ -27,11 +27,13 @@ import collections
 import contextlib
 import logging
 import multiprocessing
+import os
 import pickle
 import queue
 import signal
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -87,7 +89,7 @@ class MappingProcess:
         self.jobs.put(state)
         self.process = ctx.Process(target=_serve, name="taichi-remix-mapping", daemon=True,
                                    args=(self.jobs, self.results, self.idle, self.stop,
-                                         (backend.arch, backend.threads, backend.debug)))
+                                         (backend.arch, backend.threads, backend.debug), os.getpid()))
         with _main_module_hidden():
             self.process.start()
 
@@ -277,6 +279,14 @@ def _picklable(error: BaseException) -> BaseException:
         return RuntimeError(f"mapping process: {''.join(traceback.format_exception_only(error)).strip()}")
 
 
+def _watch_parent(parent: int) -> None:
+    """End this process once its parent is gone (killed: nothing else would tell the child, whose job queue
+    never closes)."""
+    while os.getppid() == parent:
+        time.sleep(REPORT_S)
+    os._exit(1)
+
+
 def _report(online_map: OnlineMap, results, stopped: threading.Event) -> None:
     """Send what mapping does whenever it changes (polled every :data:`REPORT_S` / 2)."""
     last = None
@@ -287,8 +297,10 @@ def _report(online_map: OnlineMap, results, stopped: threading.Event) -> None:
             last = activity
 
 
-def _serve(jobs, results, idle, stop, backend: tuple) -> None:
-    """The child's loop: the map's state first, then frames, requests, and None to end."""
+def _serve(jobs, results, idle, stop, backend: tuple, parent: int) -> None:
+    """The child's loop: the map's state first, then frames, requests, and None to end (``parent``: the
+    parent's pid)."""
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what a Ctrl-C stops
     LOG.handlers, LOG.propagate = [_Forward(results)], False
     LOG.setLevel(logging.INFO)  # the parent's handlers choose what to print

@@ -3,7 +3,10 @@ two pose stores, failures and a dead child surface in the frontend, and a real r
 
 import os
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -128,6 +131,37 @@ def test_a_child_that_dies_is_reported_not_waited_for(taichi_backend):
         worker.drain()
     assert time.perf_counter() - t0 < 5.0
     worker._end()
+
+
+def test_a_child_whose_parent_is_killed_exits(tmp_path):
+    parent = subprocess.Popen([sys.executable, "-c", f"""
+import sys, time
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+import numpy as np
+from test_mapping_process import StandInMap, _frame, _worker
+from taichi_remix.backend import init_backend
+init_backend("cpu", threads=1)
+worker = _worker(StandInMap(warm_up=1000), max_lead=2)
+worker.submit(_frame(0), np.eye(4), None, np.eye(4))
+print(worker.process.pid, flush=True)
+time.sleep(600)
+"""], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and _alive(child):
+        time.sleep(0.1)
+    assert not _alive(child)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie has exited
+        return f.read().split(")")[-1].split()[0] != "Z"
 
 
 def test_the_frontend_runs_ahead_through_the_warm_up_and_hears_what_mapping_does(taichi_backend):
