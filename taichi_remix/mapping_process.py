@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .backend import TAICHI_LOCK, current_backend, init_backend
-from .errors import LOG
+from .errors import LOG, UserError
 from .profiling import PROFILE, section
 
 if TYPE_CHECKING:
@@ -125,7 +125,8 @@ class MappingProcess:
         except queue.Empty:
             pass
         if self.error is None and not self.process.is_alive() and self.results.empty():
-            self.error = RuntimeError(f"the mapping process stopped unexpectedly (exit code {self.process.exitcode})")
+            self.error = UserError(f"the mapping process ended unexpectedly ({_how(self.process.exitcode)}); "
+                                   "the run stops here and its last checkpoint is kept")
             self.pending.clear()
 
     def _raise(self) -> None:
@@ -233,6 +234,14 @@ def _main_module_hidden():
     finally:
         for name, value in saved.items():
             setattr(main, name, value)
+
+
+def _how(exitcode: int | None) -> str:
+    if exitcode == -signal.SIGKILL:
+        return "killed by SIGKILL, as the out-of-memory killer does"
+    if exitcode is not None and exitcode < 0:
+        return f"ended by signal {-exitcode}, {signal.strsignal(-exitcode)}"
+    return f"exit code {exitcode}"
 
 
 def _dumps(online_map: OnlineMap) -> bytes:

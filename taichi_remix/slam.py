@@ -95,6 +95,9 @@ class Reconstruction:
         threaded: run mapping in a worker thread; None follows ``not system.deterministic``.
     """
 
+    _map_lost = False
+    """Set when the mapping process failed: the map it held is gone, and no checkpoint is written over the last."""
+
     def __init__(self, cfg: Config, poses: PoseSource | str | np.ndarray = "tracked", residual: bool | None = None,
                  threaded: bool | None = None):
         if current_backend() is None:
@@ -267,6 +270,9 @@ class Reconstruction:
             UserError: less free space than the previous checkpoint took (checked first), or the write
                 failed (one line; the previous checkpoint stays).
         """
+        if self._map_lost:
+            raise UserError("the mapping process failed, so this run holds no current map to save: the previous "
+                            "checkpoint is kept", path=path)
         if self._worker is not None:
             self._worker.drain(self.on_mapping)
         with section("checkpoint"):
@@ -332,6 +338,8 @@ class Reconstruction:
     def stop(self) -> None:
         """Stop the worker after the frames it holds, without raising its failure or mapping further."""
         worker, self._worker = self._worker, None
+        if isinstance(worker, MappingProcess) and worker.error is not None:
+            self._map_lost = True  # this process's copy of the map is not the map: checkpoints would lose it
         if worker is not None:
             with contextlib.suppress(BaseException):
                 worker.close()

@@ -127,7 +127,7 @@ def test_a_child_that_dies_is_reported_not_waited_for(taichi_backend):
     time.sleep(1.0)
     os.kill(worker.process.pid, signal.SIGKILL)
     t0 = time.perf_counter()
-    with pytest.raises(RuntimeError, match="mapping process stopped unexpectedly"):
+    with pytest.raises(UserError, match="mapping process ended unexpectedly .killed by SIGKILL"):
         worker.drain()
     assert time.perf_counter() - t0 < 5.0
     worker._end()
@@ -209,3 +209,30 @@ def test_a_run_with_the_mapping_process_checkpoints_and_ends_with_the_childs_map
     assert restored.next_frame == 10 and len(restored.online_map.poses) == 2
     assert restored.online_map.steps("map") == 6 + 2 and restored.online_map.field is not None
     assert restored.pose_store is restored.online_map.poses
+
+
+def test_a_run_whose_mapping_process_dies_stops_with_one_line_and_keeps_its_last_checkpoint(tmp_path,
+                                                                                           taichi_release_backend):
+    import taichi_remix as tr
+
+    from taichi_remix.synth import generate
+
+    seq = tr.open_sequence(generate(tmp_path / "seq", frames=12, width=64, height=48))
+    small = [item for item in SMALL_SEARCH + SMALL_MAPPING if item != "--set"]
+    recon = tr.Reconstruction(tr.load_config("lite", "synthetic_exact", small), poses="gt")
+    checkpoint = tmp_path / "state.pt"
+
+    def frames():
+        for i in range(len(seq)):
+            if i == 6:
+                recon.checkpoint(checkpoint)
+                os.kill(recon._worker.process.pid, signal.SIGKILL)
+            yield seq[i]
+
+    with pytest.raises(UserError, match="mapping process ended unexpectedly"):
+        recon.run(frames())
+    saved = checkpoint.read_bytes()
+    with pytest.raises(UserError, match="previous checkpoint is kept"):
+        recon.checkpoint(checkpoint)
+    assert checkpoint.read_bytes() == saved
+    assert tr.Reconstruction.restore(checkpoint).next_frame == 6
