@@ -268,7 +268,7 @@ def test_resume_refuses_an_edited_config_and_follows_a_moved_sequence(seq, tmp_p
     assert fuse(seq, run, "--poses", "gt", "--no-eval", *every_frame).exit_code == 0
     config = run / "config.yaml"
     original = config.read_text()
-    config.write_text(original.replace("max_lead_frames: 30", "max_lead_frames: 31"))
+    config.write_text(original.replace("max_lead_frames: 120", "max_lead_frames: 121"))
     result = invoke("--arch", "cpu", "fuse", "--resume", run, "--no-eval")
     assert_error(result.exit_code, result.stderr, str(config), "system.max_lead_frames", "started with",
                  alone=False)
