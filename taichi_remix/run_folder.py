@@ -378,8 +378,15 @@ def config_hash(cfg: Config) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _peak_rss_mib() -> float:
+    return sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024
+
+
 def run_info(cfg: Config, recon: Reconstruction, wall_s: float, backend: Backend) -> dict[str, Any]:
     """metrics.json's ``run`` entry: frame rates, peak memory, the config hash, untracked frames.
+
+    Peak memory is this process's peak resident set plus that of the largest child it waited for (the
+    mapping process): an upper bound of the run's, as the two peaks need not coincide.
 
     Args:
         recon: the finished :class:`~taichi_remix.slam.Reconstruction`.
@@ -391,7 +398,7 @@ def run_info(cfg: Config, recon: Reconstruction, wall_s: float, backend: Backend
     return {"frames": n, "wall_s": wall_s, "total_fps": n / wall_s if wall_s > 0 else None,
             "tracking_fps": n / recon.frontend_s if recon.frontend_s > 0 else None,
             "mapping_fps": n / busy if busy > 0 else None, "tracking_s": recon.frontend_s, "mapping_s": busy,
-            "threaded": recon.threaded, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "threaded": recon.threaded, "peak_rss_mib": _peak_rss_mib(),
             "arch": backend.arch, "threads": backend.threads, "config_hash": config_hash(cfg),
             "flagged_frames": {"count": len(flagged), "ranges": frame_ranges(flagged)},
             "depth_out_of_range": {"readings": sum(recon.frontend.out_of_range.values()),
