@@ -306,6 +306,21 @@ def _report(online_map: OnlineMap, results, stopped: threading.Event) -> None:
             last = activity
 
 
+def _map_frame(online_map: OnlineMap, frame: Frame, map_pose: np.ndarray, keyframe: int | None,
+               tracked_pose: np.ndarray) -> tuple[dict[str, float] | None, tuple | None]:
+    """One frame into the child's map: a keyframe first as the frontend took it into its copy (the pose
+    store entry, the coarse grid). Returns the losses and, when bundle adjustment moved keyframes, every
+    keyframe's corrected pose and the correction."""
+    poses = online_map.poses
+    if keyframe is not None:
+        poses.add(frame.index, tracked_pose, pose=map_pose)
+        online_map.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics, map_pose)
+    version = poses.version
+    losses = online_map.on_frame(frame, map_pose, keyframe)
+    corrected = ([kf.pose for kf in poses.keyframes], poses.correction) if poses.version != version else None
+    return losses, corrected
+
+
 def _serve(jobs, results, idle, stop, backend: tuple, parent: int) -> None:
     """The child's loop: the map's state first, then frames, requests, and None to end (``parent``: the
     parent's pid)."""
@@ -317,38 +332,27 @@ def _serve(jobs, results, idle, stop, backend: tuple, parent: int) -> None:
     PROFILE.reset()
     online_map = pickle.loads(jobs.get())
     online_map.frontend_idle = _Flag(idle)
-    poses = online_map.poses
     stopped = threading.Event()
     threading.Thread(target=_report, args=(online_map, results, stopped), daemon=True).start()
     failed = False
     sent = len(online_map.history)
     try:
         while (job := jobs.get()) is not None:
-            if job[0] == "frame":
-                _, frame, map_pose, keyframe, tracked_pose = job
-                corrected = None
-                if not failed:
-                    try:
-                        if keyframe is not None:  # what the frontend did in its copy
-                            poses.add(frame.index, tracked_pose, pose=map_pose)
-                            online_map.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics,
-                                                        map_pose)
-                        version = poses.version
-                        losses = online_map.on_frame(frame, map_pose, keyframe)
-                        if poses.version != version:
-                            corrected = ([kf.pose for kf in poses.keyframes], poses.correction)
-                    except BaseException as e:  # noqa: BLE001 - handed to the parent, which raises it
-                        failed = True
-                        results.put(("error", _picklable(e)))
-                        continue
-                else:
-                    losses = None
-                results.put(("done", frame.index, losses, online_map.history[sent:], online_map.busy_s, corrected))
-                sent = len(online_map.history)
-            elif job[0] == "state":
-                results.put(("state", _dumps(online_map)))
-            elif job[0] == "finish":
-                online_map.finish(lambda a: results.put(("activity", a)), lambda: bool(stop.value))
-                results.put(("finished", _dumps(online_map), dict(PROFILE.seconds), dict(PROFILE.calls)))
+            if failed:  # the parent raises the failure and asks for nothing more
+                continue
+            try:
+                if job[0] == "frame":
+                    losses, corrected = _map_frame(online_map, *job[1:])
+                    results.put(("done", job[1].index, losses, online_map.history[sent:], online_map.busy_s,
+                                 corrected))
+                    sent = len(online_map.history)
+                elif job[0] == "state":
+                    results.put(("state", _dumps(online_map)))
+                elif job[0] == "finish":
+                    online_map.finish(lambda a: results.put(("activity", a)), lambda: bool(stop.value))
+                    results.put(("finished", _dumps(online_map), dict(PROFILE.seconds), dict(PROFILE.calls)))
+            except BaseException as e:  # noqa: BLE001 - handed to the parent, which raises it
+                failed = True
+                results.put(("error", _picklable(e)))
     finally:
         stopped.set()

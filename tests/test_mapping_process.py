@@ -32,9 +32,10 @@ class Coarse:
 
 class StandInMap:
     """What the child needs of an OnlineMap. Every 4th frame takes 50 ms; frame 0 may warm up for
-    ``warm_up`` steps of 0.1 s; ``fail_at`` raises there; ``correct_at`` moves keyframe 0 there as BA would."""
+    ``warm_up`` steps of 0.1 s; ``fail_at`` raises there (a frame index, or ``finish``); ``correct_at``
+    moves keyframe 0 there as BA would."""
 
-    def __init__(self, warm_up: int = 0, fail_at: int | None = None, correct_at: int | None = None,
+    def __init__(self, warm_up: int = 0, fail_at: int | str | None = None, correct_at: int | None = None,
                  corrected: np.ndarray | None = None):
         self.poses, self.coarse = PoseStore(5), Coarse()
         self.history, self.busy_s, self.activity, self.frontend_idle = [], 0.0, None, False
@@ -62,6 +63,8 @@ class StandInMap:
         return {"total": float(frame.index)}
 
     def finish(self, on_step, should_stop):
+        if self.fail_at == "finish":
+            raise UserError("the final pass broke")
         for i in range(3):
             on_step(Activity("final pass", i, 3))
             self.finished_steps += 1
@@ -119,6 +122,11 @@ def test_a_failure_in_the_child_is_raised_in_the_frontend_as_it_was(taichi_backe
     with pytest.raises(UserError):  # and again when closed
         worker.close()
     assert not worker.process.is_alive()
+    worker = _worker(StandInMap(fail_at="finish"), max_lead=2)
+    worker.submit(_frame(0), np.eye(4), None, np.eye(4))
+    with pytest.raises(UserError, match="the final pass broke"):  # a request's failure too
+        worker.finish()
+    worker._end()
 
 
 def test_a_child_that_dies_is_reported_not_waited_for(taichi_backend):
