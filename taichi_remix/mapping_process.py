@@ -42,15 +42,13 @@ import numpy as np
 
 from .backend import TAICHI_LOCK, current_backend, init_backend
 from .errors import LOG, UserError
+from .mapping_thread import WAIT_REPORT_S
 from .profiling import PROFILE, section
 
 if TYPE_CHECKING:
     from .io.frame import Frame
     from .mapping.online import Activity, OnlineMap
     from .pose_store import PoseStore
-
-REPORT_S = 0.5
-"""Seconds between the parent's looks at the child while waiting for it (and the child's activity reports)."""
 
 CLOSE_S = 30.0
 """Seconds the parent waits for the child to exit once told to, before terminating it."""
@@ -145,7 +143,7 @@ class MappingProcess:
         try:
             with section("waiting for mapping") if timed else contextlib.nullcontext():
                 while not ready() and self.error is None:
-                    self._collect(REPORT_S)
+                    self._collect(WAIT_REPORT_S)
                     if should_stop is not None and should_stop():
                         self.stop.value = 1
                     if on_mapping is not None:
@@ -292,14 +290,14 @@ def _watch_parent(parent: int) -> None:
     """End this process once its parent is gone (killed: nothing else would tell the child, whose job queue
     never closes)."""
     while os.getppid() == parent:
-        time.sleep(REPORT_S)
+        time.sleep(WAIT_REPORT_S)
     os._exit(1)
 
 
 def _report(online_map: OnlineMap, results, stopped: threading.Event) -> None:
-    """Send what mapping does whenever it changes (polled every :data:`REPORT_S` / 2)."""
+    """Send what mapping does whenever it changes (polled every :data:`WAIT_REPORT_S` / 2)."""
     last = None
-    while not stopped.wait(REPORT_S / 2):
+    while not stopped.wait(WAIT_REPORT_S / 2):
         activity = online_map.activity
         if activity != last:
             results.put(("activity", activity))

@@ -37,9 +37,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import queue
 import shutil
-import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -58,6 +56,7 @@ from .io.atomic import atomic_path
 from .io.frame import Frame, Sequence
 from .io.read_ahead import read_ahead
 from .mapping_process import MappingProcess, load_map
+from .mapping_thread import MappingThread
 from .pipeline import ExplicitPipeline, TrackedFrame
 from .pose_source import PoseSource
 from .pose_store import PoseStore
@@ -115,7 +114,7 @@ class Reconstruction:
 
             threads = cfg.system.mapping_threads or (1 if self.threaded else None)
             self.online_map = OnlineMap(cfg, self.frontend.fusion.coarse, self.pose_store, threads=threads)
-        self._worker: _Worker | None = None
+        self._worker: MappingThread | None = None
         self.frontend_s = 0.0
         """Seconds the frontend spent on frames."""
         self.wall_s = 0.0
@@ -145,7 +144,7 @@ class Reconstruction:
             keyframe = tracked.keyframe
             map_pose = correction @ tracked.pose if keyframe is None else self.pose_store.pose(keyframe)
             if self.threaded:
-                warm_up = isinstance(self._worker, _Worker) and self.online_map.mapper is None
+                warm_up = isinstance(self._worker, MappingThread) and self.online_map.mapper is None
                 losses = self._worker.submit(frame, map_pose, keyframe, tracked.pose, self.on_mapping)
                 if warm_up:  # this frame may have started it: the frontend waits for it (see the module note)
                     self._worker.drain(self.on_mapping)
@@ -153,17 +152,17 @@ class Reconstruction:
                 losses = self.online_map.on_frame(frame, map_pose, keyframe)
         return Progress(tracked, frame, losses)
 
-    def _start_worker(self) -> "_Worker | MappingProcess":
+    def _start_worker(self) -> "MappingThread | MappingProcess":
         lead = self.cfg.system.max_lead_frames
         if self.cfg.system.worker == "thread":
-            return _Worker(self.online_map, lead)
+            return MappingThread(self.online_map, lead)
         return MappingProcess(self.online_map, self.pose_store, lead)
 
     def _adopt(self, state: bytes) -> None:
         """Take a mapping process's map (:meth:`MappingProcess.state`, :meth:`MappingProcess.finish`) as the
         run's: its pose store and coarse grid replace the frontend's copies. The copies are let go first,
         so that the map's coarse grid takes their Taichi fields (new fields would compile the grid's
-        kernels again: 2-3 s)."""
+        kernels again: about 2 s)."""
         self.online_map = self.frontend.fusion.coarse = None
         if isinstance(self._worker, MappingProcess):
             self._worker.mirror = None
@@ -187,7 +186,7 @@ class Reconstruction:
                 the final mapping pass; asked again before each final-pass step, True ends that pass
                 there (:attr:`~taichi_remix.mapping.online.OnlineMap.final_steps_done` says how far it got).
             on_mapping: told what mapping is doing (:attr:`OnlineMap.activity`) every
-                :data:`WAIT_REPORT_S` while the frontend waits for it, and before each final-pass step.
+                :data:`~taichi_remix.mapping_thread.WAIT_REPORT_S` while the frontend waits for it, and before each final-pass step.
 
         Returns:
             The run's :class:`~taichi_remix.result.RunResult` (``finished`` False when ``should_stop``
@@ -394,90 +393,3 @@ class Reconstruction:
 CHECKPOINT_VERSION = 10
 CHECKPOINT_SPACE_MARGIN = 1.2
 """A checkpoint is written only with this many times the previous one's size free on its disk."""
-
-WAIT_REPORT_S = 0.5
-"""Seconds between reports of what mapping does while the frontend waits for it."""
-
-
-class _Worker:
-    """The mapping in a thread: frames in through a queue, the frontend held back to a bounded lead.
-
-    While the frontend waits for it, mapping may use every torch thread (``mapping.frontend_idle``).
-    """
-
-    def __init__(self, online_map, max_lead: int):
-        self.online_map = online_map
-        self.max_lead = max(1, int(max_lead))
-        self.jobs: queue.Queue = queue.Queue()
-        self.pending: list[int] = []
-        """Indices of submitted frames the worker has not finished, oldest first."""
-        self.cond = threading.Condition()
-        self.error: BaseException | None = None
-        self.last: dict[str, float] | None = None
-        self.thread = threading.Thread(target=self._loop, name="taichi-remix-mapping", daemon=True)
-        self.thread.start()
-
-    def _loop(self) -> None:
-        while True:
-            job = self.jobs.get()
-            if job is None:
-                return
-            frame, map_pose, keyframe = job
-            try:
-                if self.error is None:
-                    losses = self.online_map.on_frame(frame, map_pose, keyframe)
-                    if losses is not None:
-                        self.last = losses
-            except BaseException as e:  # handed to the frontend thread, which re-raises it
-                self.error = e
-            with self.cond:
-                self.pending.remove(frame.index)
-                self.cond.notify_all()
-
-    def _raise(self) -> None:
-        if self.error is not None:
-            raise self.error
-
-    def _wait(self, ready: Callable[[], bool], on_mapping: Callable[[Activity | None], None] | None) -> None:
-        """Block (holding ``cond``) until ``ready()``, telling ``on_mapping`` what mapping does meanwhile."""
-        if ready():
-            return
-        self.online_map.frontend_idle = True
-        try:
-            with section("waiting for mapping"):
-                while not self.cond.wait_for(ready, timeout=WAIT_REPORT_S):
-                    if on_mapping is not None:
-                        on_mapping(self.online_map.activity)
-        finally:
-            self.online_map.frontend_idle = False
-            if on_mapping is not None:
-                on_mapping(None)
-
-    def submit(self, frame: Frame, map_pose: np.ndarray, keyframe: int | None, tracked_pose: np.ndarray | None = None,
-               on_mapping: Callable[[Activity | None], None] | None = None) -> dict[str, float] | None:
-        """Queue a frame (:meth:`OnlineMap.on_frame`'s arguments; the tracked pose, which the pose store
-        shared with the frontend has); block while the oldest unfinished frame is ``max_lead`` frames behind
-        it. Returns the losses the worker reported since the last call."""
-        self._raise()
-        with self.cond:
-            self.pending.append(frame.index)
-            self.jobs.put((frame, map_pose, keyframe))
-            self._wait(lambda: not self.pending or frame.index - self.pending[0] < self.max_lead
-                       or self.error is not None, on_mapping)
-        self._raise()
-        losses, self.last = self.last, None
-        return losses
-
-    def drain(self, on_mapping: Callable[[Activity | None], None] | None = None) -> None:
-        """Wait until the worker has finished every submitted frame (re-raising its failure)."""
-        with self.cond:
-            self._wait(lambda: not self.pending or self.error is not None, on_mapping)
-        self._raise()
-
-    def close(self, on_mapping: Callable[[Activity | None], None] | None = None) -> None:
-        """Drain the queue (re-raising a worker failure) and stop the thread."""
-        try:
-            self.drain(on_mapping)
-        finally:
-            self.jobs.put(None)
-            self.thread.join()

@@ -8,7 +8,7 @@ import pytest
 from small_runs import SMALL_MAPPING, SMALL_SEARCH
 
 from taichi_remix.profiling import PROFILE
-from taichi_remix.slam import _Worker
+from taichi_remix.mapping_thread import MappingThread
 
 
 class SlowMapping:
@@ -33,7 +33,7 @@ def _frame(i):
 
 def test_the_frontend_never_leads_the_worker_by_more_than_the_bound():
     mapping = SlowMapping()
-    worker = _Worker(mapping, max_lead=3)
+    worker = MappingThread(mapping, max_lead=3)
     leads = []
     for i in range(40):
         worker.submit(_frame(i), np.eye(4), None)
@@ -46,7 +46,7 @@ def test_the_frontend_never_leads_the_worker_by_more_than_the_bound():
 
 
 def test_a_worker_failure_is_raised_in_the_frontend():
-    worker = _Worker(SlowMapping(fail_at=5), max_lead=2)
+    worker = MappingThread(SlowMapping(fail_at=5), max_lead=2)
     with pytest.raises(RuntimeError, match="mapping failed"):
         for i in range(20):
             worker.submit(_frame(i), np.eye(4), None)
@@ -67,7 +67,7 @@ def test_a_failing_frame_source_stops_the_worker_without_the_final_pass():
 
     recon = Reconstruction.__new__(Reconstruction)  # only the worker bookkeeping matters here
     recon.online_map, recon._worker, recon._finished, recon._t0 = FinishingMapping(), None, False, None
-    recon._worker = _Worker(recon.online_map, max_lead=2)
+    recon._worker = MappingThread(recon.online_map, max_lead=2)
 
     def frames():
         yield from ()
@@ -100,7 +100,7 @@ def test_while_the_frontend_waits_mapping_may_use_every_thread_and_says_what_it_
             return None
 
     mapping = WarmingMapping()
-    worker = _Worker(mapping, max_lead=2)
+    worker = MappingThread(mapping, max_lead=2)
     heard = []
     PROFILE.reset()
     for i in range(3):
