@@ -354,7 +354,9 @@ def _write_outputs(run: _Run, evaluate: bool, gt_mesh: Path | None) -> None:
             n = mapping.steps(kind)
             return f"{n} steps" + (f", median {mapping.ms_per_step(kind):.0f} ms/step" if n else "")
 
-        click.echo(f"mapping: {steps('map')}, then {mapping.steps('final')} final steps; "
+        background = mapping.steps("background")
+        click.echo(f"mapping: {steps('map')}" + (f", {steps('background')} between frames" if background else "")
+                   + f", then {mapping.steps('final')} final steps; "
                    f"BA ({run.cfg.ba.mode}): {steps('ba')}, {mapping.reintegrated} keyframe re-integrations"
                    + (f"; worker overlap {100 * recon.overlap:.0f} %" if recon.threaded else ""))
     info = run_info(run.cfg, recon, recon.wall_s, run.backend)

@@ -194,7 +194,13 @@ class MappingConfig:
     warmup_iterations: int = 200
     """Mapping iterations on the first frame."""
     final_iterations: int = 100
-    """Mapping iterations over every keyframe after the last frame, before the mesh (all threads)."""
+    """Mapping iterations over every keyframe after the last frame, before the mesh (all threads); each
+    background step stands in for one of them, down to ``final_min_iterations``."""
+    final_min_iterations: int = 25
+    """The fewest final-pass steps, however many background steps ran."""
+    background_steps: bool = True
+    """Let the mapping process (``system.worker: process``) run mapping steps over the keyframes whenever it
+    has no frame to take in, at idle CPU priority (on the frontend's spare cycles only; Linux)."""
     rays_per_step: int = 2048
     """Rays sampled from the keyframe database per iteration."""
     current_frame_rays: int = 256

@@ -103,6 +103,7 @@ RANGES: dict[str, Range] = {
     "mapping.iterations": at_least(0, 1_000_000),
     "mapping.warmup_iterations": at_least(0, 1_000_000),
     "mapping.final_iterations": at_least(0, 1_000_000),
+    "mapping.final_min_iterations": at_least(0, 1_000_000),
     "mapping.rays_per_step": at_least(1, 10_000_000),
     "mapping.current_frame_rays": at_least(0, 10_000_000),
     "mapping.surface_samples": at_least(0, 4096),

@@ -319,9 +319,31 @@ def _map_frame(online_map: OnlineMap, frame: Frame, map_pose: np.ndarray, keyfra
     return losses, corrected
 
 
+def _background(online_map: OnlineMap, busy: threading.Lock, waiting: threading.Event,
+                stopped: threading.Event) -> None:
+    """Background steps (:meth:`OnlineMap.background_step`) while the child waits for a job (``waiting``), each
+    under ``busy``, the lock the child's jobs take; at idle CPU priority, so that they run only on cycles the
+    frontend leaves (Linux's SCHED_IDLE: a frontend thread that wakes takes its core back at once; the map's
+    Taichi kernels run on Taichi's threads, at normal priority)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # this thread only
+    except (AttributeError, OSError):  # no idle priority here: steps would slow the frontend down
+        return
+    while not stopped.is_set():
+        if not waiting.wait(WAIT_REPORT_S):
+            continue
+        with busy:
+            ran = waiting.is_set() and not stopped.is_set() and online_map.mapper is not None \
+                and not online_map.finishing
+            if ran:
+                online_map.background_step()
+        if not ran:
+            stopped.wait(0.05)
+
+
 def _serve(jobs, results, idle, stop, backend: tuple, parent: int) -> None:
     """The child's loop: the map's state first, then frames, requests, and None to end (``parent``: the
-    parent's pid)."""
+    parent's pid); background steps beside it (``mapping.background_steps``)."""
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what a Ctrl-C stops
     LOG.handlers, LOG.propagate = [_Forward(results)], False
@@ -332,25 +354,41 @@ def _serve(jobs, results, idle, stop, backend: tuple, parent: int) -> None:
     online_map.frontend_idle = _Flag(idle)
     stopped = threading.Event()
     threading.Thread(target=_report, args=(online_map, results, stopped), daemon=True).start()
+    busy, waiting = threading.Lock(), threading.Event()
+    background = threading.Thread(target=_background, args=(online_map, busy, waiting, stopped), daemon=True)
+    if online_map.cfg.mapping.background_steps:
+        background.start()
     failed = False
     sent = len(online_map.history)
     try:
-        while (job := jobs.get()) is not None:
+        while True:
+            try:
+                job = jobs.get_nowait()  # a job waiting goes first: a background step starts only on an empty queue
+            except queue.Empty:
+                waiting.set()
+                job = jobs.get()
+                waiting.clear()
+            if job is None:
+                break
             if failed:  # the parent raises the failure and asks for nothing more
                 continue
-            try:
-                if job[0] == "frame":
-                    losses, corrected = _map_frame(online_map, *job[1:])
-                    results.put(("done", job[1].index, losses, online_map.history[sent:], online_map.busy_s,
-                                 corrected))
-                    sent = len(online_map.history)
-                elif job[0] == "state":
-                    results.put(("state", _dumps(online_map)))
-                elif job[0] == "finish":
-                    online_map.finish(lambda a: results.put(("activity", a)), lambda: bool(stop.value))
-                    results.put(("finished", _dumps(online_map), dict(PROFILE.seconds), dict(PROFILE.calls)))
-            except BaseException as e:  # noqa: BLE001 - handed to the parent, which raises it
-                failed = True
-                results.put(("error", _picklable(e)))
+            with busy:
+                try:
+                    if job[0] == "frame":
+                        losses, corrected = _map_frame(online_map, *job[1:])
+                        results.put(("done", job[1].index, losses, online_map.history[sent:], online_map.busy_s,
+                                     corrected))
+                        sent = len(online_map.history)
+                    elif job[0] == "state":
+                        results.put(("state", _dumps(online_map)))
+                    elif job[0] == "finish":
+                        online_map.finish(lambda a: results.put(("activity", a)), lambda: bool(stop.value))
+                        results.put(("finished", _dumps(online_map), dict(PROFILE.seconds), dict(PROFILE.calls)))
+                except BaseException as e:  # noqa: BLE001 - handed to the parent, which raises it
+                    failed = True
+                    stopped.set()  # no more background steps either
+                    results.put(("error", _picklable(e)))
     finally:
         stopped.set()
+        if background.is_alive():
+            background.join()  # its step ends first: a thread killed inside torch or Taichi aborts the process

@@ -390,6 +390,6 @@ class Reconstruction:
         return float(np.clip((self.frontend_s + self.online_map.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 10
+CHECKPOINT_VERSION = 11
 CHECKPOINT_SPACE_MARGIN = 1.2
 """A checkpoint is written only with this many times the previous one's size free on its disk."""

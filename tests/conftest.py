@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import os
 import shutil
 from pathlib import Path
@@ -9,6 +10,12 @@ from pathlib import Path
 import pytest
 
 pytest_plugins = ["module_processes", "pytester"]  # each test module in a process of its own
+
+# Taichi's import warns (a DeprecationWarning of its own, on stderr). A whole run imports it while collecting
+# the modules that import it at their top, before any test; a module run alone would first import it inside
+# a CLI test, whose captured stderr then holds the warning. Importing it here makes both runs alike (the
+# import starts no thread: the forked test processes stay clean).
+importlib.import_module("taichi")
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -25,7 +25,9 @@ def test_residual_run_writes_the_mixed_mesh_and_a_checkpoint(tmp_path, taichi_ba
                  "mapping.csv"):
         assert (run / name).is_file(), name
     kinds = [row.split(",")[1] for row in (run / "mapping.csv").read_text().splitlines()[1:]]
-    assert kinds == ["map"] * 8 + ["ba"] * 5 + ["final"] * 3
+    # the mapping process's background steps (as many as its idle time allowed) come before the final pass
+    assert [k for k in kinds if k != "background"] == ["map"] * 8 + ["ba"] * 5 + ["final"] * 3
+    assert "background" not in kinds[kinds.index("final"):]
     mesh = trimesh.load(run / "mesh.ply", process=False)
     assert len(mesh.faces) > 1000
     for name in ("mesh.ply", "mesh_coarse.ply"):

@@ -95,3 +95,35 @@ def test_the_step_time_is_the_median_of_the_whole_run_or_of_its_latest_steps(tmp
     assert mapping.ms_per_step("map") == np.median(ms)
     assert mapping.ms_per_step("map", 2) == np.median(ms[-2:]) != np.median(ms)
     assert np.isnan(mapping.ms_per_step("ba"))
+
+
+def test_background_steps_stand_in_for_final_pass_steps_down_to_the_floor(tmp_path):
+    from taichi_remix.mapping.online import OnlineMap
+    from taichi_remix.pose_store import PoseStore
+    from taichi_remix.volume.coarse import CoarseGrid
+
+    seq = generate(tmp_path / "seq", frames=6, width=80, height=60)
+    cfg = load_config(config="synthetic", overrides=["mapping.warmup_iterations=2", "mapping.map_every=0",
+                                                     "mapping.rays_per_step=64", "ba.mode=none",
+                                                     "mapping.final_iterations=6", "mapping.final_min_iterations=2"])
+    coarse = CoarseGrid(cfg.coarse)
+    poses = PoseStore(cfg.mapping.keyframe_every)
+    mapping = OnlineMap(cfg, coarse, poses, threads=2)
+    for f in open_sequence(str(seq)):
+        keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
+        if keyframe is not None:
+            coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
+        mapping.on_frame(f, f.gt_pose, keyframe)
+    assert mapping.final_steps == 6
+    for _ in range(3):
+        mapping.background_step()
+    assert mapping.steps("background") == 3 and mapping.mapper.steps == 2 + 3
+    assert mapping.final_steps == 3 and mapping.mapper.threads == 2  # its one thread only for the step
+    for _ in range(3):
+        mapping.background_step()
+    assert mapping.final_steps == 2  # the floor
+    mapping.finish()
+    assert mapping.steps("final") == mapping.final_steps_done == 2
+    mapping.background_step()  # once the final pass began, none
+    assert mapping.steps("background") == 6 and mapping.mapper.steps == 2 + 6 + 2
+    assert mapping.csv().count(",background,") == 6

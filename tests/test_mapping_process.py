@@ -33,18 +33,34 @@ class Coarse:
 class StandInMap:
     """What the child needs of an OnlineMap. Every 4th frame takes 50 ms; frame 0 may warm up for
     ``warm_up`` steps of 0.1 s; ``fail_at`` raises there (a frame index, or ``finish``); ``correct_at``
-    moves keyframe 0 there as BA would."""
+    moves keyframe 0 there as BA would; ``background``: background steps of 10 ms (the scheduling
+    policy each ran at, whether a job was running, whether the final pass had started)."""
 
     def __init__(self, warm_up: int = 0, fail_at: int | str | None = None, correct_at: int | None = None,
-                 corrected: np.ndarray | None = None):
+                 corrected: np.ndarray | None = None, background: bool = False):
+        self.cfg = SimpleNamespace(mapping=SimpleNamespace(background_steps=background))
         self.poses, self.coarse = PoseStore(5), Coarse()
         self.history, self.busy_s, self.activity, self.frontend_idle = [], 0.0, None, False
         self.warm_up, self.fail_at, self.correct_at, self.corrected = warm_up, fail_at, correct_at, corrected
         self.seen: list[int] = []
         self.idle_seen: list[bool] = []
         self.finished_steps = 0
+        self.mapper, self.finishing, self.in_job = object(), False, False
+        self.background: list[tuple[int, bool, bool]] = []
+
+    def background_step(self):
+        self.background.append((os.sched_getscheduler(0), self.in_job, self.finishing))
+        self.history.append(("background", 10.0, {"total": -1.0}))
+        time.sleep(0.01)
 
     def on_frame(self, frame, map_pose, keyframe):
+        self.in_job = True
+        try:
+            return self._on_frame(frame)
+        finally:
+            self.in_job = False
+
+    def _on_frame(self, frame):
         if frame.index == self.fail_at:
             raise UserError("the map broke", path="frame 5")
         steps = self.warm_up if frame.index == 0 else 0
@@ -63,11 +79,13 @@ class StandInMap:
         return {"total": float(frame.index)}
 
     def finish(self, on_step, should_stop):
+        self.finishing = True
         if self.fail_at == "finish":
             raise UserError("the final pass broke")
         for i in range(3):
             on_step(Activity("final pass", i, 3))
             self.finished_steps += 1
+            time.sleep(0.05)
 
 
 def _frame(i):
@@ -93,6 +111,36 @@ def test_the_child_maps_every_frame_in_order_within_the_bound_and_its_map_comes_
     assert [d["total"] for d in losses if d][-1] >= 20.0  # losses reach the frontend
     assert "final pass 2/3" in [str(a) for a in heard]
     assert not worker.process.is_alive()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="no idle CPU priority on this system")
+def test_between_frames_the_child_runs_background_steps_at_idle_priority_and_never_beside_a_job(taichi_backend):
+    worker = _worker(StandInMap(background=True), max_lead=30)
+    for i in range(8):
+        worker.submit(_frame(i), np.eye(4), None, np.eye(4))
+        if i == 0:
+            worker.drain()  # the child has started
+        time.sleep(0.1)  # the frontend's frame: the child has nothing to do
+    final = load_map(worker.finish())
+    worker.close()
+    assert final.seen == list(range(8)) and final.finished_steps == 3
+    assert len(final.background) >= 20  # about 8 x 0.1 s of 10 ms steps
+    assert all(policy == os.SCHED_IDLE for policy, _, _ in final.background)
+    assert not any(in_job or finishing for _, in_job, finishing in final.background)
+    kinds = [kind for kind, _, _ in worker.mirror.history]
+    assert kinds.count("map") == 8 and kinds.count("background") >= 15  # reported with the frames
+
+
+def test_without_background_steps_the_child_only_maps_the_frames(taichi_backend):
+    worker = _worker(StandInMap(background=False), max_lead=30)
+    for i in range(4):
+        worker.submit(_frame(i), np.eye(4), None, np.eye(4))
+        if i == 0:
+            worker.drain()
+        time.sleep(0.1)
+    final = load_map(worker.finish())
+    worker.close()
+    assert final.seen == list(range(4)) and final.background == []
 
 
 def test_keyframes_are_mirrored_in_the_child_and_bundle_adjustments_poses_come_back(taichi_backend):
@@ -217,6 +265,32 @@ def test_a_run_with_the_mapping_process_checkpoints_and_ends_with_the_childs_map
     assert restored.next_frame == 10 and len(restored.online_map.poses) == 2
     assert restored.online_map.steps("map") == 6 + 2 and restored.online_map.field is not None
     assert restored.pose_store is restored.online_map.poses
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="no idle CPU priority on this system")
+def test_background_steps_of_a_real_run_shorten_its_final_pass_down_to_the_floor(tmp_path, taichi_release_backend):
+    import taichi_remix as tr
+    from taichi_remix.synth import generate
+
+    seq = tr.open_sequence(generate(tmp_path / "seq", frames=8, width=64, height=48))
+    small = [item for item in SMALL_SEARCH + SMALL_MAPPING if item != "--set"]
+    cfg = tr.load_config("lite", "synthetic_exact", [*small, "mapping.final_iterations=40",
+                                                     "mapping.final_min_iterations=4"])
+    recon = tr.Reconstruction(cfg, poses="gt")
+
+    def slow_frontend(report):  # leaves the child idle
+        if report.frame.index == 0:
+            recon._worker.drain()  # the child has started and warmed up
+        time.sleep(0.4)
+
+    assert recon.run(seq, progress=slow_frontend).finished
+    online_map = recon.online_map
+    background = online_map.steps("background")
+    assert background >= 5
+    assert online_map.final_steps_done == online_map.steps("final") == max(4, 40 - background)
+    kinds = [kind for kind, _, _ in online_map.history]
+    assert "background" not in kinds[kinds.index("final"):]  # none once the final pass began
+    assert all(np.isfinite(terms["total"]) for kind, _, terms in online_map.history if kind == "background")
 
 
 def test_a_run_whose_mapping_process_dies_stops_with_one_line_and_keeps_its_last_checkpoint(tmp_path,

@@ -246,7 +246,8 @@ def test_ctrl_c_in_the_final_mapping_pass_ends_it_and_writes_every_output(tmp_pa
     seq = generate(tmp_path / "seq", frames=n, width=W, height=H)
     run = tmp_path / "run"
     args = [console_script(), "--arch", "cpu", "fuse", str(seq), "--out", str(run), "--no-eval", *SMALL_SEARCH,
-            *SMALL_MAPPING, "--set", f"mapping.final_iterations={final}"]
+            *SMALL_MAPPING, "--set", f"mapping.final_iterations={final}",
+            "--set", "mapping.background_steps=false"]  # each would shorten the final pass, whose bar we wait for
     proc, seen = start_until(args, 2, final, timeout=300)  # the final pass's bar: two steps done
     proc.send_signal(signal.SIGINT)
     out, rest = proc.communicate(timeout=120)

@@ -131,9 +131,10 @@ def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.8, batc
 
 
 def _vertex_colors(field: MixedField, vertices: np.ndarray, batch: int) -> np.ndarray:
-    """[V, 3] colours from the field's colour branch; a vertex it leaves black where no coarse voxel around
-    it observed a colour (the residual alone, far from any colour the loss reached) takes the colour of
-    the nearest vertex with an observed one."""
+    """[V, 3] colours from the field's colour branch. A vertex it leaves black takes the coarse grid's colour
+    where a coarse voxel around it observed one (a residual that overshot below zero: black only where the
+    scene is), else the colour of the nearest vertex with an observed one (the residual alone, far from
+    any colour the loss reached)."""
     _, rgb = _eval(field, vertices, batch)
     rgb = np.clip(rgb, 0.0, 1.0).astype(np.float32)
     black = np.all(rgb < 1e-3, axis=1)
@@ -143,6 +144,7 @@ def _vertex_colors(field: MixedField, vertices: np.ndarray, batch: int) -> np.nd
         base = np.concatenate([field.coarse_base(torch.from_numpy(vertices[i:i + batch].astype(np.float32)))[1]
                                .numpy() for i in range(0, len(vertices), batch)])
     unobserved = np.all(base == 0, axis=1)
+    rgb[black & ~unobserved] = np.clip(base[black & ~unobserved], 0.0, 1.0)
     fill = black & unobserved
     if fill.any() and not unobserved.all():
         _, nearest = cKDTree(vertices[~unobserved]).query(vertices[fill])

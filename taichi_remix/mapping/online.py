@@ -3,7 +3,9 @@
 Every keyframe (a frame the frontend fused and the pose store made one) enters the keyframe database.
 The first keyframe creates the mixed field and gets ``mapping.warmup_iterations`` mapping steps;
 afterwards every frame whose index is a multiple of ``mapping.map_every`` gets ``mapping.iterations``
-mapping steps, then ``ba.iterations`` BA steps. After BA the corrected keyframe poses go back into the
+mapping steps, then ``ba.iterations`` BA steps. Between frames the mapping process may run background
+steps over the keyframes (:meth:`OnlineMap.background_step`), and after the last frame the final pass runs
+(:meth:`OnlineMap.finish`). After BA the corrected keyframe poses go back into the
 pose store (the mapper's next rays use them) and, with ``ba.reintegrate``, the coarse grid
 re-integrates every keyframe BA moved by more than :data:`REINTEGRATE_MOTION`.
 
@@ -79,6 +81,8 @@ class OnlineMap:
         """(``map`` or ``ba``, milliseconds, loss terms) of every step."""
         self.reintegrated = 0
         self.final_steps_done = 0
+        self.finishing = False
+        """Set once the final pass starts: no background step runs after it."""
         """Steps of the final pass run (fewer than ``mapping.final_iterations`` when it was stopped)."""
         self.busy_s = 0.0
         """Seconds spent in :meth:`on_frame`."""
@@ -142,17 +146,41 @@ class OnlineMap:
             self.activity = None
         return last
 
+    def background_step(self) -> None:
+        """One mapping step on keyframe rays, on one torch thread, while nothing else is asked of mapping
+        (``mapping.background_steps``: the mapping process runs them at idle CPU priority); each stands in
+        for a step of the final pass (:attr:`final_steps`)."""
+        if self.mapper is None or self.finishing:
+            return
+        t0 = time.perf_counter()
+        self.mapper.threads = 1
+        try:
+            with section("background"):
+                last = self.mapper.step()
+            self.history.append(("background", self.mapper.step_ms[-1], last))
+        finally:
+            self.mapper.threads = self.threads
+            self.busy_s += time.perf_counter() - t0
+
+    @property
+    def final_steps(self) -> int:
+        """Steps of the final pass: ``mapping.final_iterations`` less the background steps run, at least
+        ``mapping.final_min_iterations``."""
+        m = self.cfg.mapping
+        return max(min(m.final_min_iterations, m.final_iterations), m.final_iterations - self.steps("background"))
+
     def finish(self, on_step: Callable[[Activity], None] | None = None,
                should_stop: Callable[[], bool] | None = None) -> dict[str, float] | None:
-        """After the last frame: ``mapping.final_iterations`` steps on keyframe rays, with every torch
-        thread (the frontend is done), calling ``on_step`` before each and ending early once
-        ``should_stop`` says so. A schedule that maps rarely (lite) leaves most of the scene under-trained
-        without them: on the 300-frame 640x480 room the lite mesh was less accurate than the coarse
-        grid's. Returns the last step's losses (None when none ran)."""
-        if self.mapper is None or self.cfg.mapping.final_iterations <= 0:
+        """After the last frame: :attr:`final_steps` steps on keyframe rays, with every torch thread (the
+        frontend is done), calling ``on_step`` before each and ending early once ``should_stop`` says so.
+        A schedule that maps rarely (lite) leaves most of the scene under-trained without them: on the
+        300-frame 640x480 room the lite mesh was less accurate than the coarse grid's. Returns the last
+        step's losses (None when none ran)."""
+        self.finishing = True
+        if self.mapper is None or self.final_steps <= 0:
             return None
         t0 = time.perf_counter()
-        total = self.cfg.mapping.final_iterations
+        total = self.final_steps
         self.mapper.threads = None
         try:
             last = None
@@ -187,14 +215,15 @@ class OnlineMap:
                 self.reintegrated += 1
 
     def csv(self) -> str:
-        """Every mapping, BA and final step as CSV: step, kind (map, ba, final), ms, then the loss terms."""
+        """Every mapping, BA, background and final step as CSV: step, kind (map, ba, background, final), ms,
+        then the loss terms."""
         rows = ["step,kind,ms," + ",".join(CSV_TERMS)]
         for i, (kind, ms, terms) in enumerate(self.history):
             rows.append(f"{i},{kind},{ms:.2f}," + ",".join(f"{terms.get(n, float('nan')):.6g}" for n in CSV_TERMS))
         return "\n".join(rows) + "\n"
 
     def ms_per_step(self, kind: str = "map", last: int | None = None) -> float:
-        """Median milliseconds of a ``map``, ``ba`` or ``final`` step so far, or of the ``last`` few of them
+        """Median milliseconds of a ``map``, ``ba``, ``background`` or ``final`` step so far, or of the ``last`` few of them
         (nan before any)."""
         ms = [h[1] for h in self.history if h[0] == kind]
         if last:
