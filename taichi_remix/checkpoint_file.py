@@ -1,4 +1,8 @@
-"""Reading a checkpoint file without running what it carries.
+"""Writing a checkpoint file, and reading one without running what it carries.
+
+A checkpoint holds the run's frontend and its map apart, each as ``torch.save`` writes it (:func:`packed`),
+so that the mapping process can write the file with the frontend's part it is sent and its own map
+(:func:`save_checkpoint`): the map never crosses to the frontend's process.
 
 A checkpoint (``checkpoint/state.pt``) is a pickle of the run's objects. An ordinary unpickler calls
 whatever callable the file names, so a ``state.pt`` someone sent could run any command on ``--resume``.
@@ -16,13 +20,20 @@ checkpoints, so a missing name fails there.
 from __future__ import annotations
 
 import importlib
+import io
 import os
+import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from .errors import UserError
+from .io.atomic import atomic_path
+
+SPACE_MARGIN = 1.2
+"""A checkpoint is written only with this many times the previous one's size free on its disk."""
 
 CHECKPOINT_GLOBALS = frozenset({
     # numpy arrays and random generators
@@ -68,8 +79,45 @@ def _resolve(name: str):
     return getattr(importlib.import_module(module), attr)
 
 
-def load_checkpoint(path: str | os.PathLike):
-    """The object saved in the checkpoint at ``path`` (by ``torch.save``), read by the restricted unpickler.
+def packed(obj: Any) -> torch.Tensor:
+    """``obj`` as ``torch.save`` writes it, held in a uint8 tensor (which a checkpoint stores as its raw bytes;
+    :func:`unpacked` reads it back)."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return torch.frombuffer(buffer.getbuffer(), dtype=torch.uint8).clone()
+
+
+def unpacked(data: torch.Tensor, path: str | os.PathLike) -> Any:
+    """The object of :func:`packed`, read as :func:`load_checkpoint` reads a file (``path``: the file it
+    came from, for messages)."""
+    return load_checkpoint(path, io.BytesIO(data.numpy().tobytes()))
+
+
+def save_checkpoint(path: Path, content: dict[str, Any]) -> Path:
+    """Write ``content`` (plain values and :func:`packed` objects) to ``path`` atomically.
+
+    Raises:
+        UserError: less free space than the previous checkpoint took (checked first), or the write failed
+            (one line; the previous checkpoint stays).
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    previous = path.stat().st_size if path.is_file() else 0
+    free = shutil.disk_usage(path.parent).free
+    if free < SPACE_MARGIN * previous:
+        raise UserError(f"{free / 2**20:.0f} MiB free, the last checkpoint took {previous / 2**20:.0f} MiB: "
+                        "no room for the next one (the last one is kept)", path=path)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(content, tmp)
+    except RuntimeError as e:  # torch.save reports a failed write (a full disk) as RuntimeError
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise UserError(f"could not write the checkpoint ({first}); the previous one is kept", path=path) from None
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, data: io.BytesIO | None = None):
+    """The object saved in the checkpoint at ``path`` (by ``torch.save``; or in ``data``, read from it),
+    read by the restricted unpickler.
 
     Raises:
         UserError: the file names a type or function outside :data:`CHECKPOINT_GLOBALS` (it is not read),
@@ -77,7 +125,10 @@ def load_checkpoint(path: str | os.PathLike):
         Exception: what ``torch.load`` raises for a damaged file.
     """
     path = Path(path)
-    names = set(torch.serialization.get_unsafe_globals_in_checkpoint(path))
+    source = data if data is not None else path
+    names = set(torch.serialization.get_unsafe_globals_in_checkpoint(source))
+    if data is not None:
+        data.seek(0)
     foreign = sorted(names - CHECKPOINT_GLOBALS)
     if foreign and set(foreign) <= EARLIER_FORMAT_GLOBALS:
         raise UserError("a checkpoint of an earlier taichi-remix: a run continues with the version that started "
@@ -94,4 +145,4 @@ def load_checkpoint(path: str | os.PathLike):
             continue
     allowed += _NUMPY_DTYPES  # an array's dtype is rebuilt as an instance of its numpy.dtypes class
     with torch.serialization.safe_globals(allowed):
-        return torch.load(path, weights_only=True)
+        return torch.load(source, weights_only=True)

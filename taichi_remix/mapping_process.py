@@ -19,6 +19,17 @@ re-integrated coarse grid, the trained field and BA's poses are then the parent'
 The child's coarse grid is fused at each keyframe only when the child takes that keyframe, after the
 mapping calls before it, as in a run without a worker; the thread worker shares the frontend's coarse grid
 and so has the frontend wait for the warm-up instead (see :mod:`taichi_remix.slam`).
+
+Background steps (``mapping.background_steps``): lite maps every 100 frames, so after its warm-up the
+child waited for frames most of the run, and the final pass (100 steps, 12 s on the 300-frame 640x480
+room) ran with the frontend done. Whenever its job queue is empty the child now runs mapping steps over the
+keyframes in a thread of its own at Linux's idle priority (SCHED_IDLE: it gets a core only while the
+frontend leaves one free, and gives it back the moment a frontend thread wakes), each under the lock its
+jobs take, so that a job waits at most for one step. Each stands in for a final-pass step, down to
+``mapping.final_min_iterations`` (:attr:`~taichi_remix.mapping.online.OnlineMap.final_steps`). On that room
+(lite, alternating runs): 190-260 background steps, a final pass of 25 steps, 3.99 and 4.13 frames/s
+against 3.74 and 3.55 without, the frontend's tracking and fusion as fast, the mesh and the rendered
+colours as good or better (F1 0.987 against 0.985, PSNR 26.4 against 24.3 dB in ``bench/online.py``).
 """
 
 from __future__ import annotations
@@ -36,11 +47,13 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .backend import TAICHI_LOCK, current_backend, init_backend
+from .checkpoint_file import packed, save_checkpoint
 from .errors import LOG, UserError
 from .mapping_thread import WAIT_REPORT_S
 from .profiling import PROFILE, section
@@ -74,6 +87,8 @@ class MappingProcess:
         self.error: BaseException | None = None
         self.last: dict[str, float] | None = None
         self._reply: Any = None
+        self._checkpoints = [0, 0]
+        """Checkpoints asked of the child, and written by it."""
         ctx = multiprocessing.get_context("spawn")  # forking a process that runs Taichi and torch threads is unsafe
         self.jobs = ctx.Queue()
         self.results = ctx.Queue()
@@ -108,6 +123,8 @@ class MappingProcess:
             self.mirror.activity = message[1]
         elif kind == "log":
             LOG.log(message[1], message[2])
+        elif kind == "checkpointed":
+            self._checkpoints[1] += 1
         elif kind == "error":
             self.error = message[1]
             self.pending.clear()
@@ -186,6 +203,19 @@ class MappingProcess:
         reply, self._reply = self._reply, None
         return reply
 
+    def checkpoint(self, path: Path, content: dict[str, Any], wait: bool = True,
+                   on_mapping: Callable[[Activity | None], None] | None = None) -> None:
+        """Have the child write a checkpoint at ``path`` once it has finished every frame submitted before:
+        ``content`` (the frontend's part) with its map as ``content["map"]``
+        (:func:`~taichi_remix.checkpoint_file.save_checkpoint`); ``wait``: return once it is written
+        (re-raising the child's failure), else at once (a failure is raised at a later call)."""
+        self._raise()
+        self._checkpoints[0] += 1
+        self.jobs.put(("checkpoint", path, content))
+        if wait:
+            self._wait(lambda: self._checkpoints[1] >= self._checkpoints[0], on_mapping, timed=False)
+            self._raise()
+
     def state(self, on_mapping: Callable[[Activity | None], None] | None = None) -> bytes:
         """The child's map once it has finished every submitted frame, pickled (:func:`load_map` reads it)."""
         return self._ask(("state",), on_mapping)[1]
@@ -242,10 +272,11 @@ def _how(exitcode: int | None) -> str:
     return f"exit code {exitcode}"
 
 
-def _dumps(online_map: OnlineMap) -> bytes:
-    idle, online_map.frontend_idle = online_map.frontend_idle, False
+def _dumps(online_map: OnlineMap, dumps: Callable[[Any], Any] = lambda obj: pickle.dumps(
+        obj, protocol=pickle.HIGHEST_PROTOCOL)) -> Any:
+    idle, online_map.frontend_idle = online_map.frontend_idle, False  # the child's view of a shared byte
     try:
-        return pickle.dumps(online_map, protocol=pickle.HIGHEST_PROTOCOL)
+        return dumps(online_map)
     finally:
         online_map.frontend_idle = idle
 
@@ -381,6 +412,10 @@ def _serve(jobs, results, idle, stop, backend: tuple, parent: int) -> None:
                         sent = len(online_map.history)
                     elif job[0] == "state":
                         results.put(("state", _dumps(online_map)))
+                    elif job[0] == "checkpoint":
+                        with section("writing the checkpoint"):
+                            save_checkpoint(job[1], {**job[2], "map": _dumps(online_map, packed)})
+                        results.put(("checkpointed",))
                     elif job[0] == "finish":
                         online_map.finish(lambda a: results.put(("activity", a)), lambda: bool(stop.value))
                         results.put(("finished", _dumps(online_map), dict(PROFILE.seconds), dict(PROFILE.calls)))

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import shutil
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -49,10 +48,9 @@ import torch
 
 from . import __version__
 from .backend import TAICHI_LOCK, current_backend, init_backend
-from .checkpoint_file import load_checkpoint
+from .checkpoint_file import load_checkpoint, packed, save_checkpoint, unpacked
 from .config import Config
 from .errors import UserError
-from .io.atomic import atomic_path
 from .io.frame import Frame, Sequence
 from .io.read_ahead import read_ahead
 from .mapping_process import MappingProcess, load_map
@@ -65,7 +63,7 @@ from .result import RunResult
 from .volume.mesh import Mesh, extract_mesh
 
 if TYPE_CHECKING:
-    from .mapping.online import Activity
+    from .mapping.online import Activity, OnlineMap
 
 
 @dataclass(frozen=True)
@@ -158,15 +156,17 @@ class Reconstruction:
             return MappingThread(self.online_map, lead)
         return MappingProcess(self.online_map, self.pose_store, lead)
 
-    def _adopt(self, state: bytes) -> None:
-        """Take a mapping process's map (:meth:`MappingProcess.state`, :meth:`MappingProcess.finish`) as the
-        run's: its pose store and coarse grid replace the frontend's copies. The copies are let go first,
-        so that the map's coarse grid takes their Taichi fields (new fields would compile the grid's
-        kernels again: about 2 s)."""
+    def _adopt(self, online_map: OnlineMap | bytes) -> None:
+        """Take a map (a mapping process's, pickled: :meth:`MappingProcess.state`, :meth:`MappingProcess.finish`;
+        or a checkpoint's) as the run's: its pose store and coarse grid replace the frontend's. The old ones
+        are let go first, so that the map's coarse grid takes their Taichi fields (new fields would compile
+        the grid's kernels again: about 2 s)."""
         self.online_map = self.frontend.fusion.coarse = None
         if isinstance(self._worker, MappingProcess):
             self._worker.mirror = None
-        self.online_map = online_map = load_map(state)
+        if isinstance(online_map, bytes):
+            online_map = load_map(online_map)
+        self.online_map = online_map
         self.pose_store = self.frontend.pose_store = online_map.poses
         self.frontend.fusion.coarse = online_map.coarse
         if isinstance(self._worker, MappingProcess):
@@ -212,7 +212,7 @@ class Reconstruction:
                     return self.result(finished=False)
                 if (every > 0 and self.next_frame % every == 0) or \
                         (seconds > 0 and time.perf_counter() - last >= seconds):
-                    self.checkpoint(checkpoint)
+                    self.checkpoint(checkpoint, wait=False)
                     last = time.perf_counter()
         except BaseException:
             self.stop()
@@ -262,8 +262,13 @@ class Reconstruction:
         """Index of the first frame not processed yet (where a restored run continues)."""
         return len(self.frontend.frames)
 
-    def checkpoint(self, path: str | os.PathLike) -> Path:
-        """Write the whole run state to ``path`` atomically (after the worker has caught up).
+    def checkpoint(self, path: str | os.PathLike, wait: bool = True) -> Path:
+        """Write the whole run state to ``path`` atomically: the frontend as it is now and the map once
+        mapping has taken in every frame submitted before (:mod:`.checkpoint_file`).
+
+        With the mapping process the child writes the file, with this process's frontend bytes and its own
+        map (which never crosses here); ``wait`` False returns at once, and a failure to write surfaces at
+        a later frame.
 
         Raises:
             UserError: less free space than the previous checkpoint took (checked first), or the write
@@ -272,28 +277,30 @@ class Reconstruction:
         if self._map_lost:
             raise UserError("the mapping process failed, so this run holds no current map to save: the previous "
                             "checkpoint is kept", path=path)
-        if self._worker is not None:
+        if isinstance(self._worker, MappingThread):
             self._worker.drain(self.on_mapping)
         with section("checkpoint"):
+            content = {"version": CHECKPOINT_VERSION, "package": __version__, "frontend": self._frontend_state()}
             if isinstance(self._worker, MappingProcess):
-                self._adopt(self._worker.state(self.on_mapping))
-            return self._save(Path(path))
+                self._worker.checkpoint(Path(path), content, wait, self.on_mapping)
+                return Path(path)
+            with TAICHI_LOCK:
+                content["map"] = packed(self.online_map) if self.online_map is not None else None
+            return save_checkpoint(Path(path), content)
 
-    def _save(self, path: Path) -> Path:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        previous = path.stat().st_size if path.is_file() else 0
-        free = shutil.disk_usage(path.parent).free
-        if free < CHECKPOINT_SPACE_MARGIN * previous:
-            raise UserError(f"{free / 2**20:.0f} MiB free, the last checkpoint took {previous / 2**20:.0f} MiB: "
-                            "no room for the next one (the last one is kept)", path=path)
+    def _frontend_state(self) -> torch.Tensor:
+        """This run without its map (the online map, pose store and coarse grid it holds), as
+        :func:`~taichi_remix.checkpoint_file.packed` writes it; without a map, all of it."""
+        if self.online_map is None:
+            with TAICHI_LOCK:
+                return packed(self)
+        parts = self.online_map, self.pose_store, self.frontend.pose_store, self.frontend.fusion.coarse
+        self.online_map = self.pose_store = self.frontend.pose_store = self.frontend.fusion.coarse = None
         try:
-            with TAICHI_LOCK, atomic_path(path) as tmp:
-                torch.save({"version": CHECKPOINT_VERSION, "package": __version__, "reconstruction": self}, tmp)
-        except RuntimeError as e:  # torch.save reports a failed write (a full disk) as RuntimeError
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise UserError(f"could not write the checkpoint ({first}); the previous one is kept",
-                            path=path) from None
-        return path
+            with TAICHI_LOCK:
+                return packed(self)
+        finally:
+            self.online_map, self.pose_store, self.frontend.pose_store, self.frontend.fusion.coarse = parts
 
     @classmethod
     def restore(cls, path: str | os.PathLike) -> "Reconstruction":
@@ -318,7 +325,12 @@ class Reconstruction:
         if state.get("package") != __version__:
             raise UserError(f"written by taichi-remix {state.get('package')}, this is {__version__}: a run "
                             "continues with the version that started it", path=path)
-        return state["reconstruction"]
+        with TAICHI_LOCK:
+            recon = unpacked(state["frontend"], path)
+            online_map = unpacked(state["map"], path) if state["map"] is not None else None
+        if online_map is not None:
+            recon._adopt(online_map)
+        return recon
 
     def __getstate__(self) -> dict:
         state = dict(vars(self))
@@ -335,10 +347,18 @@ class Reconstruction:
             self._t0 = time.perf_counter() - elapsed  # wall time counts the earlier sessions too
 
     def stop(self) -> None:
-        """Stop the worker after the frames it holds, without raising its failure or mapping further."""
-        worker, self._worker = self._worker, None
-        if isinstance(worker, MappingProcess) and worker.error is not None:
-            self._map_lost = True  # this process's copy of the map is not the map: checkpoints would lose it
+        """Stop the worker after the frames it holds, without raising its failure or mapping further (a
+        mapping process's map becomes the run's first)."""
+        worker = self._worker
+        if isinstance(worker, MappingProcess):
+            adopted = False
+            if worker.error is None:
+                with contextlib.suppress(BaseException):  # it failed now, or a second Ctrl-C came
+                    self._adopt(worker.state())
+                    adopted = True
+            if not adopted:
+                self._map_lost = True  # this process's copy of the map is not the map: checkpoints would lose it
+        self._worker = None
         if worker is not None:
             with contextlib.suppress(BaseException):
                 worker.close()
@@ -352,8 +372,11 @@ class Reconstruction:
             self._finished = True  # the final pass runs in the process
             try:
                 self._adopt(self._worker.finish(on_mapping, should_stop))
-            finally:
+            except BaseException:
                 self.stop()
+                raise
+            worker, self._worker = self._worker, None
+            worker.close()
         if self._worker is not None:
             worker, self._worker = self._worker, None
             worker.close(on_mapping)
@@ -390,6 +413,4 @@ class Reconstruction:
         return float(np.clip((self.frontend_s + self.online_map.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 11
-CHECKPOINT_SPACE_MARGIN = 1.2
-"""A checkpoint is written only with this many times the previous one's size free on its disk."""
+CHECKPOINT_VERSION = 12

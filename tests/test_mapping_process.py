@@ -267,6 +267,30 @@ def test_a_run_with_the_mapping_process_checkpoints_and_ends_with_the_childs_map
     assert restored.pose_store is restored.online_map.poses
 
 
+def test_a_run_stopped_by_a_failure_of_its_own_keeps_the_childs_map_for_its_checkpoint(tmp_path,
+                                                                                      taichi_release_backend):
+    import taichi_remix as tr
+    from taichi_remix.synth import generate
+
+    seq = tr.open_sequence(generate(tmp_path / "seq", frames=8, width=64, height=48))
+    small = [item for item in SMALL_SEARCH + SMALL_MAPPING if item != "--set"]
+    recon = tr.Reconstruction(tr.load_config("lite", "synthetic_exact", small), poses="gt")
+
+    def frames():
+        for i in range(6):
+            yield seq[i]
+        raise UserError("not a readable image", path="depth/6.png")  # the frontend's failure, not mapping's
+
+    with pytest.raises(UserError, match="not a readable image"):
+        recon.run(frames())
+    assert recon._worker is None and recon.online_map.field is not None  # the child's trained map came back
+    assert recon.online_map.steps("map") == 6 and recon.pose_store is recon.online_map.poses
+    checkpoint = recon.checkpoint(tmp_path / "state.pt")  # written here now, with that map
+    restored = tr.Reconstruction.restore(checkpoint)
+    assert restored.next_frame == 6 and restored.online_map.steps("map") == 6
+    assert restored.online_map.field is not None and len(restored.online_map.poses) == 2
+
+
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="no idle CPU priority on this system")
 def test_background_steps_of_a_real_run_shorten_its_final_pass_down_to_the_floor(tmp_path, taichi_release_backend):
     import taichi_remix as tr
