@@ -11,9 +11,10 @@ corrected pose) and the coarse grid's integration at that corrected pose, which 
 its own copy before sending it. What comes back: every mapping call's losses and steps (the parent's
 copy of the map keeps :attr:`~taichi_remix.mapping.online.OnlineMap.history` and ``busy_s`` current),
 bundle adjustment's corrected poses (into the parent's pose store, from which new keyframes take their
-correction), what mapping is doing (progress lines), the engine's warnings, and a failure. At a
-checkpoint and after the final pass the child's whole map comes back pickled, and the parent's run takes
-it in place of its own map, pose store and coarse grid (:meth:`Reconstruction._adopt`): the
+correction), what mapping is doing (progress lines), the engine's warnings, and a failure. A checkpoint
+is written by the child (the frontend's part is sent with the request, the map is the child's). After the
+final pass, or when the run stops early, the child's whole map comes back pickled, and the parent's run
+takes it in place of its own map, pose store and coarse grid (:meth:`Reconstruction._adopt`): the
 re-integrated coarse grid, the trained field and BA's poses are then the parent's.
 
 The child's coarse grid is fused at each keyframe only when the child takes that keyframe, after the

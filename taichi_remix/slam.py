@@ -26,9 +26,13 @@ corrected pose. The frontend adds keyframes there and carries new frames by its 
 takes keyframes from it and writes bundle adjustment's poses back.
 
 Checkpoints: :meth:`Reconstruction.checkpoint` pickles the whole run at a frame boundary (volumes as their
-blocks, networks, optimisers, keyframes, random generators, poses, the next frame's index) once the
-worker has caught up; :meth:`Reconstruction.restore` rebuilds it in a new process (reading only the types
-a checkpoint holds: :mod:`.checkpoint_file`), and the run continues
+blocks, networks, optimisers, keyframes, random generators, poses, the next frame's index): the frontend
+as it is then, and the map once mapping has taken in every frame before. The two are stored apart, so that
+the mapping process writes the file itself with the frontend's part it is sent and its own map, after the
+frames before it, while the frontend tracks on (it pays only its own pickling: 0.6 s on the 300-frame
+640x480 room, where taking the child's map into this process and writing the whole cost 4-6 s); a run
+stopped early takes the child's map first. :meth:`Reconstruction.restore` rebuilds it in a new process
+(reading only the types a checkpoint holds: :mod:`.checkpoint_file`), and the run continues
 from :attr:`Reconstruction.next_frame` as if it had never stopped (when deterministic: to float
 rounding; torch's CPU kernels are not always bitwise reproducible across processes).
 """
