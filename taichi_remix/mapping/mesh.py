@@ -130,25 +130,30 @@ def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.8, batc
         return mesh
 
 
+BLACK = 0.5 / 255
+"""A colour below this in every channel is written as (0, 0, 0) in a PLY's 8-bit colours."""
+
+
 def _vertex_colors(field: MixedField, vertices: np.ndarray, batch: int) -> np.ndarray:
-    """[V, 3] colours from the field's colour branch. A vertex it leaves black takes the coarse grid's colour
-    where a coarse voxel around it observed one (a residual that overshot below zero: black only where the
-    scene is), else the colour of the nearest vertex with an observed one (the residual alone, far from
-    any colour the loss reached)."""
+    """[V, 3] colours from the field's colour branch. A vertex it leaves black (a residual that overshot
+    below zero, or the residual alone far from any colour the loss reached) takes the coarse grid's colour
+    where that is not black, else the colour of the nearest vertex that is not (a camera's pure black,
+    every channel below half a level, is noise-free darkness no real sensor reads)."""
     _, rgb = _eval(field, vertices, batch)
     rgb = np.clip(rgb, 0.0, 1.0).astype(np.float32)
-    black = np.all(rgb < 1e-3, axis=1)
+    black = np.all(rgb < BLACK, axis=1)
     if field.coarse is None or not black.any():
         return rgb
     with torch.no_grad():
         base = np.concatenate([field.coarse_base(torch.from_numpy(vertices[i:i + batch].astype(np.float32)))[1]
                                .numpy() for i in range(0, len(vertices), batch)])
-    unobserved = np.all(base == 0, axis=1)
-    rgb[black & ~unobserved] = np.clip(base[black & ~unobserved], 0.0, 1.0)
-    fill = black & unobserved
-    if fill.any() and not unobserved.all():
-        _, nearest = cKDTree(vertices[~unobserved]).query(vertices[fill])
-        rgb[fill] = rgb[~unobserved][nearest]
+    base = np.clip(base, 0.0, 1.0)
+    coloured = black & ~np.all(base < BLACK, axis=1)
+    rgb[coloured] = base[coloured]
+    black &= ~coloured
+    if black.any() and not black.all():
+        _, nearest = cKDTree(vertices[~black]).query(vertices[black])
+        rgb[black] = rgb[~black][nearest]
     return rgb
 
 
