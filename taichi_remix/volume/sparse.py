@@ -56,8 +56,8 @@ class VolumeFull(UserError):
     pick larger voxels or a shorter depth range)."""
 
 
-@ti.kernel
-def _smooth_quads(depth: ti.types.ndarray(), band: ti.f32, quads: ti.types.ndarray()):
+@ti.func
+def _mark_smooth_quads(depth: ti.template(), band, quads: ti.template()):
     """``quads[v, u]`` = 1 where the four pixels from (u, v) to (u + 1, v + 1) are valid and within ``band`` of
     each other (one smooth surface: :func:`_depth_at` interpolates them), else 0."""
     height, width = depth.shape[0], depth.shape[1]
@@ -74,7 +74,7 @@ def _smooth_quads(depth: ti.types.ndarray(), band: ti.f32, quads: ti.types.ndarr
 
 @ti.func
 def _depth_at(depth: ti.template(), quads: ti.template(), uf, vf, u, v):
-    """Depth at sub-pixel (uf, vf): bilinear over the four surrounding pixels where :func:`_smooth_quads`
+    """Depth at sub-pixel (uf, vf): bilinear over the four surrounding pixels where :func:`_mark_smooth_quads`
     marked them one smooth surface, else the nearest pixel (u, v).
 
     Nearest-pixel lookups step the projective distance by a whole pixel's depth range: on a floor seen
@@ -240,25 +240,22 @@ class SparseVolume:
             raise ValueError(f"rgb is {tuple(rgb.shape)}, expected {(intrinsics.height, intrinsics.width, 3)}")
         pose32 = np.ascontiguousarray(pose, dtype=np.float32)
         self._frame_id += 1
-        self._n_touched[None] = 0
-        self._n_new[None] = 0
         self._last_touched = 0
         k = (float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy))
-        self._touch_blocks(depth, pose32, *k, self._frame_id, 1 if sign > 0 else 0)
-        n = int(self._n_touched[None])
+        quads = (torch.empty(depth.shape, dtype=torch.uint8, device=depth.device) if isinstance(depth, torch.Tensor)
+                 else np.empty(depth.shape, np.uint8))
+        counts = self._touch_blocks(depth, quads, pose32, *k, self._frame_id, 1 if sign > 0 else 0)
+        n, n_new = int(counts[0]), int(counts[1])
         if n > MAX_TOUCHED_BLOCKS:
             raise VolumeFull(f"a frame touched {n} blocks, more than the {MAX_TOUCHED_BLOCKS} supported")
         if sign > 0:
-            self._allocated += int(self._n_new[None])
+            self._allocated += n_new
             if self._allocated > self.capacity:
                 raise VolumeFull(f"the {self.voxel_size * 100:g} cm volume holds {self._allocated} blocks, more "
                                  f"than the {self.capacity} it may (Taichi crashes past 2 GiB in one sparse "
                                  "tree); use larger voxels or a smaller sensor.max_depth")
         if self.code_pool is not None:
             self.code_pool.assign(self._touched, n)
-        quads = (torch.empty(depth.shape, dtype=torch.uint8, device=depth.device) if isinstance(depth, torch.Tensor)
-                 else np.empty(depth.shape, np.uint8))
-        _smooth_quads(depth, self.trunc, quads)
         self._update_voxels(depth, rgb if self.with_color else depth, quads, pose32, *k, n, float(sign))
         self._last_touched = n
         return n
@@ -272,10 +269,16 @@ class SparseVolume:
         return self._touched.to_numpy()[: self._last_touched]
 
     @ti.kernel
-    def _touch_blocks(self, depth: ti.types.ndarray(), pose: ti.types.ndarray(), fx: ti.f32, fy: ti.f32,
-                      cx: ti.f32, cy: ti.f32, frame_id: ti.i32, allocate: ti.i32):
+    def _touch_blocks(self, depth: ti.types.ndarray(), quads: ti.types.ndarray(), pose: ti.types.ndarray(),
+                      fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, frame_id: ti.i32,
+                      allocate: ti.i32) -> ti.types.vector(2, ti.i32):
         """List (once each) the window blocks from one truncation in front of the frame's depth to
-        ``BEHIND_BAND`` truncations behind it."""
+        ``BEHIND_BAND`` truncations behind it, mark the frame's smooth ``quads``, and return (blocks listed,
+        blocks allocated). One launch for what took three and four counter reads and writes from Python
+        (12-50 us each)."""
+        self._n_touched[None] = 0
+        self._n_new[None] = 0
+        _mark_smooth_quads(depth, self.trunc, quads)
         R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         step = ti.min(self.block_size * 0.5, self.trunc)
@@ -313,6 +316,7 @@ class SparseVolume:
                                 k = ti.atomic_add(self._n_touched[None], 1)
                                 if k < MAX_TOUCHED_BLOCKS:
                                     self._touched[k] = block
+        return ti.Vector([self._n_touched[None], self._n_new[None]])
 
     @ti.kernel
     def _update_voxels(self, depth: ti.types.ndarray(), rgb: ti.types.ndarray(), quads: ti.types.ndarray(),
@@ -323,7 +327,12 @@ class SparseVolume:
         A voxel's camera-frame position is its row's start plus a step along the block's last axis, and
         its pixel one reciprocal and a floor per axis away (against a 3x3 product per voxel, two divisions
         and ``ti.round``: the 1 cm update 13 % faster; 16 of 1.48 M voxels crossed a threshold the other way).
+        :meth:`_touch_blocks` allocated every block it visits, so its writes do not activate: a write
+        otherwise re-checks each pointer level with volatile loads (integration 5-6 % faster at 1 and 2 cm,
+        paired frame by frame in one process, with the same voxels bit for bit).
         """
+        for node in ti.static(self.fields.pointer_snodes):
+            ti.no_activate(node)
         R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         height, width = depth.shape[0], depth.shape[1]
