@@ -365,10 +365,7 @@ def _background(online_map: OnlineMap, busy: threading.Lock, waiting: threading.
         if not waiting.wait(WAIT_REPORT_S):
             continue
         with busy:
-            ran = waiting.is_set() and not stopped.is_set() and online_map.mapper is not None \
-                and not online_map.finishing
-            if ran:
-                online_map.background_step()
+            ran = waiting.is_set() and not stopped.is_set() and online_map.background_step()
         if not ran:
             stopped.wait(0.05)
 

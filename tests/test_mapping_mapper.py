@@ -116,7 +116,7 @@ def test_background_steps_stand_in_for_final_pass_steps_down_to_the_floor(tmp_pa
         mapping.on_frame(f, f.gt_pose, keyframe)
     assert mapping.final_steps == 6
     for _ in range(3):
-        mapping.background_step()
+        assert mapping.background_step()
     assert mapping.steps("background") == 3 and mapping.mapper.steps == 2 + 3
     assert mapping.final_steps == 3 and mapping.mapper.threads == 2  # its one thread only for the step
     for _ in range(3):
@@ -124,6 +124,6 @@ def test_background_steps_stand_in_for_final_pass_steps_down_to_the_floor(tmp_pa
     assert mapping.final_steps == 2  # the floor
     mapping.finish()
     assert mapping.steps("final") == mapping.final_steps_done == 2
-    mapping.background_step()  # once the final pass began, none
+    assert not mapping.background_step()  # once the final pass began, none
     assert mapping.steps("background") == 6 and mapping.mapper.steps == 2 + 6 + 2
     assert mapping.csv().count(",background,") == 6

@@ -34,7 +34,7 @@ class StandInMap:
     """What the child needs of an OnlineMap. Every 4th frame takes 50 ms; frame 0 may warm up for
     ``warm_up`` steps of 0.1 s; ``fail_at`` raises there (a frame index, or ``finish``); ``correct_at``
     moves keyframe 0 there as BA would; ``background``: background steps of 10 ms (the scheduling
-    policy each ran at, whether a job was running, whether the final pass had started)."""
+    policy each ran at, whether a job was running; none once the final pass started)."""
 
     def __init__(self, warm_up: int = 0, fail_at: int | str | None = None, correct_at: int | None = None,
                  corrected: np.ndarray | None = None, background: bool = False):
@@ -46,12 +46,15 @@ class StandInMap:
         self.idle_seen: list[bool] = []
         self.finished_steps = 0
         self.mapper, self.finishing, self.in_job = object(), False, False
-        self.background: list[tuple[int, bool, bool]] = []
+        self.background: list[tuple[int, bool]] = []
 
     def background_step(self):
-        self.background.append((os.sched_getscheduler(0), self.in_job, self.finishing))
+        if self.finishing:  # as OnlineMap.background_step: no step once the final pass began
+            return False
+        self.background.append((os.sched_getscheduler(0), self.in_job))
         self.history.append(("background", 10.0, {"total": -1.0}))
         time.sleep(0.01)
+        return True
 
     def on_frame(self, frame, map_pose, keyframe):
         self.in_job = True
@@ -125,8 +128,8 @@ def test_between_frames_the_child_runs_background_steps_at_idle_priority_and_nev
     worker.close()
     assert final.seen == list(range(8)) and final.finished_steps == 3
     assert len(final.background) >= 20  # about 8 x 0.1 s of 10 ms steps
-    assert all(policy == os.SCHED_IDLE for policy, _, _ in final.background)
-    assert not any(in_job or finishing for _, in_job, finishing in final.background)
+    assert all(policy == os.SCHED_IDLE for policy, _ in final.background)
+    assert not any(in_job for _, in_job in final.background)
     kinds = [kind for kind, _, _ in worker.mirror.history]
     assert kinds.count("map") == 8 and kinds.count("background") >= 15  # reported with the frames
 

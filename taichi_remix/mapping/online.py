@@ -146,12 +146,13 @@ class OnlineMap:
             self.activity = None
         return last
 
-    def background_step(self) -> None:
+    def background_step(self) -> bool:
         """One mapping step on keyframe rays, on one torch thread, while nothing else is asked of mapping
         (``mapping.background_steps``: the mapping process runs them at idle CPU priority); each stands in
-        for a step of the final pass (:attr:`final_steps`)."""
+        for a step of the final pass (:attr:`final_steps`). False, with no step, before the warm-up made the
+        mapper or once the final pass began."""
         if self.mapper is None or self.finishing:
-            return
+            return False
         t0 = time.perf_counter()
         self.mapper.threads = 1
         try:
@@ -161,6 +162,7 @@ class OnlineMap:
         finally:
             self.mapper.threads = self.threads
             self.busy_s += time.perf_counter() - t0
+        return True
 
     @property
     def final_steps(self) -> int:
