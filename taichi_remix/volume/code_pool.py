@@ -58,7 +58,8 @@ class CodePool:
 
     @ti.func
     def write(self, s, code):
-        """Set the code of ring voxel ``s``, whose block holds a slot (:meth:`assign`)."""
+        """Set the code of ring voxel ``s``, whose block holds a slot (:meth:`assign`, which allocated its
+        chunk: a kernel that writes may turn activation off, ``ti.no_activate(chunk_snode)``)."""
         self.codes[self._index(s)] = code
 
     @ti.kernel
@@ -76,6 +77,7 @@ class CodePool:
                 else:
                     slot = self.state[0]
                     self.state[0] += 1
+                    ti.activate(self.chunk_snode, [slot // CHUNK_BLOCKS])  # so that writes need not activate
                 self.table[b] = slot
 
     @ti.kernel

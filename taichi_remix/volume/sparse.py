@@ -333,6 +333,8 @@ class SparseVolume:
         """
         for node in ti.static(self.fields.pointer_snodes):
             ti.no_activate(node)
+        if ti.static(self.pooled_codes):
+            ti.no_activate(self.code_pool.chunk_snode)  # :meth:`CodePool.assign` allocated the chunks
         R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         height, width = depth.shape[0], depth.shape[1]
