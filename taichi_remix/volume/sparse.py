@@ -36,6 +36,13 @@ TOUCH_STRIDE = 2
 WIDE_BLOCK = 0.16
 WIDE_BLOCK_TOUCH_STRIDE = 4
 
+# Blocks this wide or wider test the four pixels of their bilinear depth at each voxel instead of in a
+# pass over every pixel first: their band voxels are few against the frame's pixels (a 640x480 pass costs
+# Taichi about 2 ms whatever its body). Same room, paired frame by frame, same voxels: integration 9 %
+# faster at 2 cm, 2 % slower at 1 cm, where the pass stays (testing at every voxel once took a third of
+# the 1 cm update).
+SMOOTH_PER_VOXEL_BLOCK = 0.16
+
 # Voxels up to this many truncation distances behind the measured depth are updated (clamped to -1).
 # With the usual cut at one truncation, noise drops the voxels just behind the surface whose noisy
 # SDF fell below -trunc, so the average near the surface is biased positive and the zero crossing sits
@@ -57,35 +64,47 @@ class VolumeFull(UserError):
 
 
 @ti.func
-def _mark_smooth_quads(depth: ti.template(), band, quads: ti.template()):
-    """``quads[v, u]`` = 1 where the four pixels from (u, v) to (u + 1, v + 1) are valid and within ``band`` of
-    each other (one smooth surface: :func:`_depth_at` interpolates them), else 0."""
-    height, width = depth.shape[0], depth.shape[1]
-    for v, u in ti.ndrange(height, width):
-        smooth = 0
-        if u + 1 < width and v + 1 < height:
-            d00, d01 = depth[v, u], depth[v, u + 1]
-            d10, d11 = depth[v + 1, u], depth[v + 1, u + 1]
-            lo = ti.min(ti.min(d00, d01), ti.min(d10, d11))
-            hi = ti.max(ti.max(d00, d01), ti.max(d10, d11))
-            smooth = lo > 0 and hi - lo < band
-        quads[v, u] = ti.cast(smooth, ti.u8)
+def _is_smooth(depth: ti.template(), band, v, u):
+    """1 where the four pixels from (u, v) to (u + 1, v + 1) lie in the image, are valid and are within
+    ``band`` of each other (one smooth surface: :func:`_depth_at` interpolates them), else 0."""
+    smooth = 0
+    if u >= 0 and v >= 0 and u + 1 < depth.shape[1] and v + 1 < depth.shape[0]:
+        d00, d01 = depth[v, u], depth[v, u + 1]
+        d10, d11 = depth[v + 1, u], depth[v + 1, u + 1]
+        lo = ti.min(ti.min(d00, d01), ti.min(d10, d11))
+        hi = ti.max(ti.max(d00, d01), ti.max(d10, d11))
+        smooth = lo > 0 and hi - lo < band
+    return smooth
 
 
 @ti.func
-def _depth_at(depth: ti.template(), quads: ti.template(), uf, vf, u, v):
-    """Depth at sub-pixel (uf, vf): bilinear over the four surrounding pixels where :func:`_mark_smooth_quads`
-    marked them one smooth surface, else the nearest pixel (u, v).
+def _mark_smooth_quads(depth: ti.template(), band, quads: ti.template()):
+    """``quads[v, u]`` = :func:`_is_smooth` of every pixel (a loop of the launch that calls it)."""
+    for v, u in ti.ndrange(depth.shape[0], depth.shape[1]):
+        quads[v, u] = ti.cast(_is_smooth(depth, band, v, u), ti.u8)
+
+
+@ti.func
+def _depth_at(depth: ti.template(), quads: ti.template(), band, uf, vf, u, v, per_voxel: ti.template()):
+    """Depth at sub-pixel (uf, vf): bilinear over the four surrounding pixels where they are one smooth
+    surface (:func:`_is_smooth`; read from the frame's ``quads``, or tested here when ``per_voxel``), else
+    the nearest pixel (u, v).
 
     Nearest-pixel lookups step the projective distance by a whole pixel's depth range: on a floor seen
     at grazing angles 4-5 m away at 320x240 that is +-3 cm, a full truncation, so a single frame's map
-    disagreed with the next frame by 0.2-0.3 truncations even without noise. The quads are marked once a
-    frame: testing the four pixels at every voxel took a third of the 1 cm update.
+    disagreed with the next frame by 0.2-0.3 truncations even without noise. Small voxels mark the quads
+    once a frame (:data:`SMOOTH_PER_VOXEL_BLOCK`).
     """
     d = depth[v, u]
     u0 = ti.cast(ti.floor(uf), ti.i32)
     v0 = ti.cast(ti.floor(vf), ti.i32)
-    if u0 >= 0 and v0 >= 0 and quads[v0, u0]:  # (u, v) is in the image, so u0 and v0 are below its size
+    smooth = 0
+    if ti.static(per_voxel):
+        smooth = _is_smooth(depth, band, v0, u0)
+    else:
+        if u0 >= 0 and v0 >= 0:  # (u, v) is in the image, so u0 and v0 are below its size
+            smooth = quads[v0, u0]
+    if smooth:
         a = uf - u0
         b = vf - v0
         d = ((1 - b) * ((1 - a) * depth[v0, u0] + a * depth[v0, u0 + 1])
@@ -130,6 +149,8 @@ class SparseVolume:
         self.block_size = self.voxel_size * BLOCK
         self.touch_stride = WIDE_BLOCK_TOUCH_STRIDE if self.block_size >= WIDE_BLOCK - 1e-9 else TOUCH_STRIDE
         """Pixel stride of the pass that lists a frame's blocks."""
+        self.smooth_per_voxel = self.block_size >= SMOOTH_PER_VOXEL_BLOCK - 1e-9
+        """Whether a voxel tests the pixels of its bilinear depth itself (no pass over the frame first)."""
         extent = tuple(extent or (1000.0, 1000.0, 1000.0))
         self._extent = extent
         window = [math.ceil(e / self.block_size) + 1 for e in extent]
@@ -242,8 +263,9 @@ class SparseVolume:
         self._frame_id += 1
         self._last_touched = 0
         k = (float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy))
-        quads = (torch.empty(depth.shape, dtype=torch.uint8, device=depth.device) if isinstance(depth, torch.Tensor)
-                 else np.empty(depth.shape, np.uint8))
+        shape = (1, 1) if self.smooth_per_voxel else tuple(depth.shape)
+        quads = (torch.empty(shape, dtype=torch.uint8, device=depth.device) if isinstance(depth, torch.Tensor)
+                 else np.empty(shape, np.uint8))
         counts = self._touch_blocks(depth, quads, pose32, *k, self._frame_id, 1 if sign > 0 else 0)
         n, n_new = int(counts[0]), int(counts[1])
         if n > MAX_TOUCHED_BLOCKS:
@@ -273,12 +295,13 @@ class SparseVolume:
                       fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, frame_id: ti.i32,
                       allocate: ti.i32) -> ti.types.vector(2, ti.i32):
         """List (once each) the window blocks from one truncation in front of the frame's depth to
-        ``BEHIND_BAND`` truncations behind it, mark the frame's smooth ``quads``, and return (blocks listed,
-        blocks allocated). One launch for what took three and four counter reads and writes from Python
-        (12-50 us each)."""
+        ``BEHIND_BAND`` truncations behind it, mark the frame's smooth ``quads`` (small voxels), and return
+        (blocks listed, blocks allocated). One launch for what took three and four counter reads and writes
+        from Python (12-50 us each)."""
         self._n_touched[None] = 0
         self._n_new[None] = 0
-        _mark_smooth_quads(depth, self.trunc, quads)
+        if ti.static(not self.smooth_per_voxel):
+            _mark_smooth_quads(depth, self.trunc, quads)
         R = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
         t = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
         step = ti.min(self.block_size * 0.5, self.trunc)
@@ -327,9 +350,11 @@ class SparseVolume:
         A voxel's camera-frame position is its row's start plus a step along the block's last axis, and
         its pixel one reciprocal and a floor per axis away (against a 3x3 product per voxel, two divisions
         and ``ti.round``: the 1 cm update 13 % faster; 16 of 1.48 M voxels crossed a threshold the other way).
-        :meth:`_touch_blocks` allocated every block it visits, so its writes do not activate: a write
-        otherwise re-checks each pointer level with volatile loads (integration 5-6 % faster at 1 and 2 cm,
-        paired frame by frame in one process, with the same voxels bit for bit).
+        :meth:`_touch_blocks` allocated every block it visits, so its writes do not activate (a write
+        otherwise re-checks each pointer level). With the one-launch listing, integration 0.98x the time at
+        2 cm and 0.99x at 1 cm, the same voxels bit for bit: within noise. Paired frame by frame in one
+        process, in both orders of building the two volumes, as the one built second ran 6 % faster with
+        identical code.
         """
         for node in ti.static(self.fields.pointer_snodes):
             ti.no_activate(node)
@@ -363,7 +388,7 @@ class SparseVolume:
                             d = depth[v, u]
                         if d > 0 and d - p.z >= -(BEHIND_BAND + 1.0) * self.trunc:
                             if d - p.z <= 2.0 * self.trunc:
-                                d = _depth_at(depth, quads, uf, vf, u, v)
+                                d = _depth_at(depth, quads, self.trunc, uf, vf, u, v, self.smooth_per_voxel)
                             sdf = d - p.z
                             if sdf >= -BEHIND_BAND * self.trunc:
                                 obs = ti.min(1.0, ti.max(-1.0, sdf / self.trunc))
