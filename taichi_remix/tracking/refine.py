@@ -25,8 +25,11 @@ from .photometric import PhotometricReference
 
 
 MAX_RETRIES = 4
-CONVERGED = 1e-6
-"""Converged: a step lowers (or the quadratic model predicts it lowers) the cost by less than this fraction."""
+CONVERGED = 1e-5
+"""Converged: a step lowers (or the quadratic model predicts it lowers) the cost by less than this fraction.
+Against 1e-6, on the 640x480 Kinect room (300 frames, lite) and the 320x240 quick-start room, Kinect hall
+and apartment: 6-18 % fewer cost evaluations and 12-29 % less refinement time, ATE 0.538 -> 0.533, 0.135
+-> 0.134, 0.228 -> 0.221 and 0.543 -> 0.538 cm; 1e-4 lost 0.05-0.07 cm on the hall and the apartment."""
 LOST_GREY = 3.0
 """A point the reference frame stops seeing costs as much as a grey-level residual of this many sigmas."""
 
