@@ -122,11 +122,13 @@ def config(preset: str | None, config_file: str | None, overrides: tuple[str, ..
 @cli.command()
 @click.pass_context
 def backend(ctx: click.Context) -> None:
-    """Initialise Taichi with --arch/--threads and report what it runs on."""
-    from taichi_remix.backend import init_backend
+    """Initialise Taichi with --arch/--threads and report what it runs on: the arch, threads, kernel cache,
+    the processor or GPU with its memory, and torch's device."""
+    from taichi_remix.backend import device_summary, init_backend
 
     b = init_backend(ctx.obj["arch"], ctx.obj["threads"])
-    click.echo(f"arch {b.arch} (requested {b.requested}), {b.threads} threads, kernel cache {b.cache_dir}")
+    click.echo(f"arch {b.arch} (requested {b.requested}), {b.threads} threads, kernel cache {b.cache_dir}; "
+               f"{device_summary(b)}")
 
 
 cli.add_command(fuse)

@@ -52,7 +52,7 @@ class FreePoses(torch.nn.Module):
         """Make room for ``n`` keyframes; True when the parameter was replaced (rebuild its optimiser)."""
         if n <= self.delta.shape[0]:
             return False
-        grown = torch.zeros(max(n, 2 * self.delta.shape[0]), 6)
+        grown = self.delta.new_zeros(max(n, 2 * self.delta.shape[0]), 6)
         grown[: self.delta.shape[0]] = self.delta.detach()
         self.delta = torch.nn.Parameter(grown)
         return True

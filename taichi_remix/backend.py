@@ -11,11 +11,16 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import platform
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .errors import UserError, detail, notice
+
+if TYPE_CHECKING:
+    import torch
 
 ARCHES = ("auto", "cpu", "cuda")
 
@@ -184,3 +189,29 @@ def init_backend(arch: str | None = None, threads: int | None = None, debug: boo
 def current_backend() -> Backend | None:
     """The backend set up by :func:`init_backend`, or None before it ran."""
     return _backend
+
+
+def device_summary(backend: Backend) -> str:
+    """What a run's tensors and kernels run on, for ``taichi-remix backend``: the processor or GPU, its
+    memory, and torch's device (the run's, :func:`torch_device`)."""
+    import torch
+
+    if backend.arch == "cuda":
+        props = torch.cuda.get_device_properties(0)
+        name, memory = props.name, props.total_memory
+    else:
+        name = platform.processor() or platform.machine()
+        with contextlib.suppress(OSError):
+            with open("/proc/cpuinfo") as f:
+                name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), name)
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") if hasattr(os, "sysconf") else 0
+    return f"device {name}, {memory / 2**30:.1f} GiB; torch {torch.__version__} on {torch_device()}"
+
+
+def torch_device() -> torch.device:
+    """The device of a run's torch tensors (keyframe rays, the residual network, the pose MLP, their
+    optimisers): Taichi's, so that tensors cross to Taichi kernels as ndarrays without copies. CUDA where
+    Taichi runs on CUDA, else (and before :func:`init_backend`) the CPU."""
+    import torch
+
+    return torch.device("cuda" if _backend is not None and _backend.arch == "cuda" else "cpu")

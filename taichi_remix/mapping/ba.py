@@ -72,17 +72,23 @@ class BundleAdjuster(OptimiserState):
         self.cfg = cfg
         self.mode = cfg.ba.mode
         b = cfg.ba
-        self.model: PoseMLP | FreePoses = (PoseMLP(b.hidden, b.layers, b.pose_scale) if self.mode == "rba"
-                                           else FreePoses())
+        with torch.device(self.device):
+            self.model: PoseMLP | FreePoses = (PoseMLP(b.hidden, b.layers, b.pose_scale) if self.mode == "rba"
+                                               else FreePoses())
         self.optimizer = self._new_optimizer()
-        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
         self.threads = threads
         self.horizon = max(2, int(b.index_horizon))
-        self.base = torch.empty(0, 4, 4, dtype=torch.float64)
+        self.base = torch.empty(0, 4, 4, dtype=torch.float64, device=self.device)
         """[K, 4, 4] base poses (float64)."""
         self.steps = 0
         self.step_ms: list[float] = []
         self.last: dict[str, float] = {}
+
+    @property
+    def device(self) -> torch.device:
+        """Where the pose model, its optimiser state and the base poses live: the keyframe database's device."""
+        return self.keyframes.device
 
     def _new_optimizer(self) -> torch.optim.Adam:
         lr = self.cfg.ba.lr if self.mode == "rba" else self.cfg.ba.tba_lr
@@ -90,7 +96,7 @@ class BundleAdjuster(OptimiserState):
 
     def _rebase(self) -> None:
         """Fold the current corrections into the base poses and zero the model's output."""
-        self.base = torch.as_tensor(self.corrected_poses())
+        self.base = torch.as_tensor(self.corrected_poses(), device=self.device)
         if isinstance(self.model, PoseMLP):
             self.model.zero_head()
         else:
@@ -107,12 +113,13 @@ class BundleAdjuster(OptimiserState):
             if isinstance(self.model, FreePoses) and self.model.reserve(self.horizon):
                 self.optimizer = self._new_optimizer()
         if k > len(self.base):
-            new = torch.stack([torch.as_tensor(self.keyframes.pose(i)) for i in range(len(self.base), k)])
+            new = torch.as_tensor(np.stack([self.keyframes.pose(i) for i in range(len(self.base), k)]),
+                                  device=self.device)
             self.base = torch.cat([self.base, new])
 
     def index_input(self, k: int) -> Tensor:
         """[k] normalised keyframe indices ``2 i / H - 1`` (H: the current horizon)."""
-        return 2 * torch.arange(k, dtype=torch.float32) / self.horizon - 1
+        return 2 * torch.arange(k, dtype=torch.float32, device=self.device) / self.horizon - 1
 
     def _poses(self) -> Tensor:
         """[K, 4, 4] float32 corrected poses, differentiable in the model's parameters."""
@@ -132,7 +139,7 @@ class BundleAdjuster(OptimiserState):
             aa, t = self.model(self.index_input(k), aa0.float(), base[:, :3, 3].float())
             aa = aa0 + (aa.double() - aa0.float().double())
             t = base[:, :3, 3] + (t.double() - base[:, :3, 3].float().double())
-            return pose_matrix(aa, t).numpy()
+            return pose_matrix(aa, t).cpu().numpy()
 
     def step(self) -> dict[str, float]:
         """One Adam step of the pose model on ``mapping.rays_per_step`` keyframe rays.

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..backend import torch_device
 from ..config import Config
 from ..nn.decoder import ResidualField
 from ..profiling import section
@@ -76,12 +77,15 @@ class MixedField(torch.nn.Module):
 
     @classmethod
     def from_config(cls, cfg: Config, coarse: CoarseGrid, centre: np.ndarray, residual: bool = True,
-                    network_only: bool = False, half_extent: float | None = None) -> "MixedField":
-        """The field of a run whose first camera sits at ``centre`` (see the module note on the box)."""
+                    network_only: bool = False, half_extent: float | None = None,
+                    device: torch.device | str | None = None) -> "MixedField":
+        """The field of a run whose first camera sits at ``centre`` (see the module note on the box), its
+        network on ``device`` (default: the run's, :func:`~taichi_remix.backend.torch_device`)."""
         network = None
         if residual or network_only:
-            lo, hi = scene_box(centre, cfg.mapping.far if half_extent is None else half_extent)
-            network = ResidualField.from_config(cfg.residual, lo, hi)
+            with torch.device(device if device is not None else torch_device()):
+                lo, hi = scene_box(centre, cfg.mapping.far if half_extent is None else half_extent)
+                network = ResidualField.from_config(cfg.residual, lo, hi)
             if cfg.residual.hash_kernel == "taichi":
                 network.grid.interp = taichi_hash_interp
         return cls(coarse, network, cfg.residual.trunc, network_only, cfg.residual.partial_coarse)
@@ -89,6 +93,12 @@ class MixedField(torch.nn.Module):
     @property
     def has_network(self) -> bool:
         return self.network is not None
+
+    @property
+    def device(self) -> torch.device:
+        """Where the field takes and gives its points and values: its network's device (the CPU without one;
+        the coarse grid's Taichi kernels take tensors on the device Taichi runs on)."""
+        return self.network.grid.table.device if self.network is not None else torch.device("cpu")
 
     def coarse_base(self, points: Tensor, clamp: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
         """(tsdf [N] rescaled and clamped to [-clamp, clamp], rgb [N, 3], valid [N]: all 8 corners
@@ -110,7 +120,7 @@ class MixedField(torch.nn.Module):
         if self.network_only:
             ones = points.new_ones(n)
             out = self.network(points)
-            return FieldValues(out.tsdf, out.rgb, ones, torch.zeros(n, dtype=torch.bool))
+            return FieldValues(out.tsdf, out.rgb, ones, torch.zeros(n, dtype=torch.bool, device=points.device))
         wide, c_rgb, valid = self.coarse_base(points, clamp=max(1.0, amplification))
         c_tsdf = wide.clamp(-1.0, 1.0) if amplification > 1 else wide
         if self.network is None:

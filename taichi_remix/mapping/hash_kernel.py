@@ -145,7 +145,7 @@ class TaichiHashInterp(torch.autograd.Function):
     @staticmethod
     def forward(ctx, points: Tensor, table: Tensor, inv_cells: tuple[float, ...]) -> Tensor:  # type: ignore[override]
         points = points.detach().float().contiguous()
-        inv = torch.tensor(inv_cells, dtype=torch.float32)
+        inv = torch.tensor(inv_cells, dtype=torch.float32, device=points.device)
         ctx.save_for_backward(points, table, inv)
         levels, features = table.shape[0], table.shape[2]
         out = points.new_empty(points.shape[0], levels * features)

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..backend import torch_device
 from ..geometry import Intrinsics, pixel_rays
 from ..pose_store import PoseStore
 
@@ -43,13 +44,14 @@ def select_pixels(depth: np.ndarray, fraction: float, rng: np.random.Generator) 
     return np.sort(rng.choice(valid, size=min(n, len(valid)), replace=False))
 
 
-def frame_rays(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, pixels: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
-    """Camera-frame directions [n, 3], depths [n] and colours [n, 3] of flat pixel indices (float32)."""
+def frame_rays(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, pixels: np.ndarray,
+               device: torch.device | str = "cpu") -> tuple[Tensor, Tensor, Tensor]:
+    """Camera-frame directions [n, 3], depths [n] and colours [n, 3] of flat pixel indices (float32, on
+    ``device``)."""
     dirs = pixel_rays(intr).reshape(-1, 3)[pixels]
     d = depth.reshape(-1)[pixels]
     c = rgb.reshape(-1, 3)[pixels].astype(np.float32) / 255.0
-    return (torch.from_numpy(dirs.astype(np.float32)), torch.from_numpy(d.astype(np.float32)),
-            torch.from_numpy(c))
+    return tuple(torch.from_numpy(a).to(device) for a in (dirs.astype(np.float32), d.astype(np.float32), c))
 
 
 def _directions(pixels: Tensor, intrinsics: Tensor) -> Tensor:
@@ -82,25 +84,33 @@ class KeyframeDatabase:
             keyframes the mapping thread has taken in).
         fraction: share of a keyframe's valid-depth pixels kept (``mapping.keyframe_pixel_fraction``).
         seed: seed of the pixel choice.
+        device: where the rays are kept and drawn (default: the run's, :func:`~taichi_remix.backend.torch_device`).
     """
 
-    def __init__(self, poses: PoseStore, fraction: float = 0.05, seed: int = 0):
+    def __init__(self, poses: PoseStore, fraction: float = 0.05, seed: int = 0,
+                 device: torch.device | str | None = None):
         self.store = poses
         self.fraction = float(fraction)
         self.rng = np.random.default_rng(seed)
         self.size = 0
         self._count = 0
-        self._pixels = torch.empty(0, 2, dtype=torch.int16)
-        self._depth = torch.empty(0)
-        self._rgb = torch.empty(0, 3, dtype=torch.uint8)
-        self._kf = torch.empty(0, dtype=torch.int32)
-        self._intrinsics = torch.empty(0, 4, dtype=torch.float64)
+        on = {"device": torch.device(device) if device is not None else torch_device()}
+        self._pixels = torch.empty(0, 2, dtype=torch.int16, **on)
+        self._depth = torch.empty(0, **on)
+        self._rgb = torch.empty(0, 3, dtype=torch.uint8, **on)
+        self._kf = torch.empty(0, dtype=torch.int32, **on)
+        self._intrinsics = torch.empty(0, 4, dtype=torch.float64, **on)
         """[K, 4] fx, fy, cx, cy of each keyframe."""
         self._pose_stack: tuple[tuple[int, int], Tensor] | None = None
 
     def __len__(self) -> int:
         """Number of keyframes whose rays the database holds."""
         return self._count
+
+    @property
+    def device(self) -> torch.device:
+        """Where the rays are kept: every tensor the database gives is on it."""
+        return self._depth.device
 
     @property
     def frame_index(self) -> list[int]:
@@ -130,11 +140,11 @@ class KeyframeDatabase:
         self._reserve(self.size + n)
         sl = slice(self.size, self.size + n)
         v, u = np.divmod(pixels, intr.width)
-        self._pixels[sl] = torch.from_numpy(np.stack([u, v], 1).astype(np.int16))
-        self._depth[sl] = torch.from_numpy(depth.reshape(-1)[pixels].astype(np.float32))
-        self._rgb[sl] = torch.from_numpy(np.ascontiguousarray(rgb.reshape(-1, 3)[pixels], dtype=np.uint8))
+        self._pixels[sl] = torch.from_numpy(np.stack([u, v], 1).astype(np.int16)).to(self.device)
+        self._depth[sl] = torch.from_numpy(depth.reshape(-1)[pixels].astype(np.float32)).to(self.device)
+        self._rgb[sl] = torch.from_numpy(np.ascontiguousarray(rgb.reshape(-1, 3)[pixels], dtype=np.uint8)).to(self.device)
         self._kf[sl] = kf
-        k = torch.tensor([[intr.fx, intr.fy, intr.cx, intr.cy]], dtype=torch.float64)
+        k = torch.tensor([[intr.fx, intr.fy, intr.cx, intr.cy]], dtype=torch.float64, device=self.device)
         self._intrinsics = torch.cat([self._intrinsics, k])
         self.size += n
         self._count += 1
@@ -148,7 +158,8 @@ class KeyframeDatabase:
         key = (self.store.version, self._count)
         if self._pose_stack is None or self._pose_stack[0] != key:
             poses = [self.store.keyframes[k].pose for k in range(self._count)]
-            stack = torch.as_tensor(np.stack(poses)).float() if poses else torch.empty(0, 4, 4)
+            stack = (torch.as_tensor(np.stack(poses), dtype=torch.float32, device=self.device) if poses
+                     else torch.empty(0, 4, 4, device=self.device))
             self._pose_stack = (key, stack)
         return self._pose_stack[1]
 
@@ -163,13 +174,14 @@ class KeyframeDatabase:
 
     def sample_camera(self, n: int, generator: torch.Generator | None = None
                       ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """``n`` rays drawn uniformly (with replacement) over every stored ray, in their camera frames.
+        """``n`` rays drawn uniformly (with replacement) over every stored ray, in their camera frames
+        (``generator``, when given, on :attr:`device`).
 
         Returns camera-frame directions [n, 3], depths [n], colours [n, 3] and keyframe ids [n].
         """
         if self.size == 0:
             raise ValueError("the keyframe database is empty")
-        return self._rays(torch.randint(self.size, (n,), generator=generator))
+        return self._rays(torch.randint(self.size, (n,), generator=generator, device=self.device))
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> RayBatch:
         """``n`` rays as :meth:`sample_camera` draws them, in world space at the current poses."""
@@ -179,14 +191,14 @@ class KeyframeDatabase:
 
 
 def sample_frame(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, pose: np.ndarray, n: int,
-                 rng: np.random.Generator) -> RayBatch:
-    """``n`` random valid-depth rays of one frame (the current frame's share of a mapping step)."""
+                 rng: np.random.Generator, device: torch.device | str = "cpu") -> RayBatch:
+    """``n`` random valid-depth rays of one frame (the current frame's share of a mapping step), on ``device``."""
     valid = np.flatnonzero(np.isfinite(depth.reshape(-1)) & (depth.reshape(-1) > 0))
     pixels = rng.choice(valid, size=n, replace=len(valid) < n) if len(valid) else valid
-    dirs, d, c = frame_rays(depth, rgb, intr, pixels)
-    origins, world = to_world(torch.as_tensor(np.asarray(pose), dtype=torch.float32), dirs)
+    dirs, d, c = frame_rays(depth, rgb, intr, pixels, device)
+    origins, world = to_world(torch.as_tensor(np.asarray(pose), dtype=torch.float32, device=device), dirs)
     return RayBatch(origins.contiguous(), world.contiguous(), d, c,
-                    torch.full((len(pixels),), -1, dtype=torch.int64))
+                    torch.full((len(pixels),), -1, dtype=torch.int64, device=device))
 
 
 def concat(*batches: RayBatch) -> RayBatch:

@@ -41,7 +41,7 @@ class Mapper(OptimiserState):
         self.keyframes = keyframes
         self.cfg = cfg
         self.optimizer = self._new_optimizer()
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator(device=keyframes.device).manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.smooth_size = smooth_size
         self.smooth_spacing = smooth_spacing
@@ -58,7 +58,7 @@ class Mapper(OptimiserState):
         if current_frame is not None and self.cfg.current_frame_rays > 0:
             frame, pose = current_frame
             extra = sample_frame(frame.depth, frame.rgb, frame.intrinsics, pose, self.cfg.current_frame_rays,
-                                 self.rng)
+                                 self.rng, self.keyframes.device)
             batch = concat(batch, extra)
         return batch
 

@@ -46,9 +46,9 @@ def _eval(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray
     tsdf, rgb = [], []
     with torch.no_grad():
         for i in range(0, len(points), batch):
-            t, c = field(torch.from_numpy(points[i:i + batch].astype(np.float32)))
-            tsdf.append(t.numpy())
-            rgb.append(c.numpy())
+            t, c = field(torch.from_numpy(points[i:i + batch].astype(np.float32)).to(field.device))
+            tsdf.append(t.cpu().numpy())
+            rgb.append(c.cpu().numpy())
     if not tsdf:
         return np.zeros(0, np.float32), np.zeros((0, 3), np.float32)
     return np.concatenate(tsdf), np.concatenate(rgb)
@@ -67,9 +67,9 @@ def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.nd
     base, valid = [], []
     with torch.no_grad():
         for i in range(0, len(points), 4 * batch):
-            b, _, v = field.coarse_base(torch.from_numpy(points[i:i + 4 * batch].astype(np.float32)))
-            base.append(b.numpy())
-            valid.append(v.numpy())
+            b, _, v = field.coarse_base(torch.from_numpy(points[i:i + 4 * batch].astype(np.float32)).to(field.device))
+            base.append(b.cpu().numpy())
+            valid.append(v.cpu().numpy())
     tsdf = np.concatenate(base) if base else np.zeros(0, np.float32)
     return tsdf, np.concatenate(valid) if valid else np.zeros(0, bool)
 
@@ -145,8 +145,9 @@ def _vertex_colors(field: MixedField, vertices: np.ndarray, batch: int) -> np.nd
     if field.coarse is None or not black.any():
         return rgb
     with torch.no_grad():
-        base = np.concatenate([field.coarse_base(torch.from_numpy(vertices[i:i + batch].astype(np.float32)))[1]
-                               .numpy() for i in range(0, len(vertices), batch)])
+        base = np.concatenate([field.coarse_base(torch.from_numpy(vertices[i:i + batch].astype(np.float32))
+                                                 .to(field.device))[1].cpu().numpy()
+                               for i in range(0, len(vertices), batch)])
     base = np.clip(base, 0.0, 1.0)
     coloured = black & ~np.all(base < BLACK, axis=1)
     rgb[coloured] = base[coloured]
@@ -201,14 +202,15 @@ def render_view(field: MixedField, pose: np.ndarray, intrinsics: Intrinsics, *, 
     ``surface_samples`` stratified samples within ``range_d`` of it (bin centres, no jitter) with the
     paper's weights. Pixel rays are processed ``chunk`` at a time.
     """
+    on = {"device": field.device}
     dirs_cam = pixel_rays(intrinsics).reshape(-1, 3).astype(np.float32)
-    R = torch.as_tensor(np.asarray(pose)[:3, :3], dtype=torch.float32)
-    t = torch.as_tensor(np.asarray(pose)[:3, 3], dtype=torch.float32)
-    dirs = torch.from_numpy(dirs_cam) @ R.T
+    R = torch.as_tensor(np.asarray(pose)[:3, :3], dtype=torch.float32, **on)
+    t = torch.as_tensor(np.asarray(pose)[:3, 3], dtype=torch.float32, **on)
+    dirs = torch.from_numpy(dirs_cam).to(field.device) @ R.T
     n = dirs.shape[0]
-    depth_out = torch.zeros(n)
-    rgb_out = torch.zeros(n, 3)
-    zs = near + (far - near) * (torch.arange(search_samples, dtype=torch.float32) + 0.5) / search_samples
+    depth_out = torch.zeros(n, **on)
+    rgb_out = torch.zeros(n, 3, **on)
+    zs = near + (far - near) * (torch.arange(search_samples, dtype=torch.float32, **on) + 0.5) / search_samples
     with torch.no_grad():
         for i in range(0, n, chunk):
             d = dirs[i:i + chunk]
@@ -236,4 +238,4 @@ def render_view(field: MixedField, pose: np.ndarray, intrinsics: Intrinsics, *, 
             depth_out[i + rows] = depth
             rgb_out[i + rows] = c.clamp(0, 1)
     h, w_ = intrinsics.height, intrinsics.width
-    return depth_out.view(h, w_).numpy(), rgb_out.view(h, w_, 3).numpy()
+    return depth_out.view(h, w_).cpu().numpy(), rgb_out.view(h, w_, 3).cpu().numpy()

@@ -1,0 +1,102 @@
+"""One device for a run's tensors: the keyframe rays, the residual network, the pose MLP, their optimiser
+state and everything a mapping step, a BA step and the mesh create are on the run's device (the CPU here,
+CUDA where Taichi runs on CUDA), never on torch's default device.
+
+On the CPU the two devices are the same, so the tests make the default device ``meta`` (tensors without
+storage): a tensor that some step creates without naming the run's device lands there, and the step
+fails as soon as it meets the run's tensors, as it would on a GPU."""
+
+import contextlib
+import os
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from taichi_remix.config_files import load_config
+from taichi_remix.io.sequence import open_sequence
+from taichi_remix.synth import generate
+
+pytestmark = pytest.mark.usefixtures("taichi_backend")
+
+
+@contextlib.contextmanager
+def default_device(device: str):
+    """Make ``device`` torch's default for the block (restored after)."""
+    before = torch.get_default_device()
+    torch.set_default_device(device)
+    try:
+        yield
+    finally:
+        torch.set_default_device(before)
+
+
+def test_the_run_device_follows_taichi():
+    from taichi_remix.backend import current_backend, torch_device
+
+    assert torch_device() == torch.device(current_backend().arch)
+
+
+def test_backend_reports_the_device_its_memory_and_the_torch_device():
+    from click.testing import CliRunner
+
+    from taichi_remix.backend import current_backend
+    from taichi_remix.cli.main import cli
+
+    result = CliRunner().invoke(cli, ["--arch", current_backend().arch, "backend"])
+    assert result.exit_code == 0, result.output
+    found = re.search(r"; device (.+), ([0-9.]+) GiB; torch (\S+) on (\S+)$", result.stdout.strip())
+    assert found, result.stdout
+    assert found[3] == torch.__version__ and found[4] == current_backend().arch
+    if current_backend().arch == "cpu":
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+        assert abs(float(found[2]) - total) <= 0.05
+    else:
+        assert abs(float(found[2]) - torch.cuda.get_device_properties(0).total_memory / 2**30) <= 0.05
+
+
+def test_the_default_meta_device_breaks_a_stray_tensor():
+    """The check the tests below rely on: under a meta default, a tensor made without a device cannot
+    be mixed with the run's."""
+    with default_device("meta"), pytest.raises((RuntimeError, NotImplementedError)):
+        float((torch.zeros(3) + torch.ones(3, device="cpu")).sum())
+
+
+def test_mapping_ba_and_the_mesh_create_every_tensor_on_the_run_device(tmp_path):
+    from taichi_remix.mapping.online import OnlineMap
+    from taichi_remix.mapping.mesh import mixed_mesh, render_view
+    from taichi_remix.pose_store import PoseStore
+    from taichi_remix.volume.coarse import CoarseGrid
+
+    seq = generate(tmp_path / "seq", frames=11, width=80, height=60)
+    cfg = load_config(config="synthetic", overrides=[
+        "mapping.keyframe_every=5", "mapping.warmup_iterations=2", "mapping.map_every=5", "mapping.iterations=2",
+        "mapping.rays_per_step=256", "mapping.current_frame_rays=32", "ba.mode=rba", "ba.iterations=2",
+        "ba.hidden=16"])
+    coarse = CoarseGrid(cfg.coarse)
+    poses = PoseStore(cfg.mapping.keyframe_every)
+    frames = list(open_sequence(str(seq)))
+    with default_device("meta"):
+        online = OnlineMap(cfg, coarse, poses, threads=1)
+        for f in frames:
+            keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
+            if keyframe is not None:
+                coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
+            online.on_frame(f, f.gt_pose, keyframe)
+        assert online.background_step()
+        mesh = mixed_mesh(online.field, 0.04, threads=1)
+        depth, rgb = render_view(online.field, frames[0].gt_pose, frames[0].intrinsics, search_samples=32,
+                                 surface_samples=8)
+    kinds = [kind for kind, _, _ in online.history]
+    assert kinds.count("map") == 2 + 2 * 2 and kinds.count("ba") == 2 * 2 and kinds.count("background") == 1
+    assert all(np.isfinite(terms["total"]) for _, _, terms in online.history)
+    cpu = torch.device("cpu")
+    tensors = [*online.field.network.parameters(), *online.field.network.buffers(), *online.ba.model.parameters(),
+               online.ba.base, online.keyframes.poses()]
+    tensors += [v for group in (online.mapper.optimizer, online.ba.optimizer) for s in group.state.values()
+                for v in s.values() if isinstance(v, torch.Tensor)]
+    assert {t.device for t in tensors} == {cpu}
+    assert online.keyframes.device == online.field.device == online.ba.device == cpu
+    assert len(mesh.faces) > 0 and np.isfinite(mesh.vertices).all()
+    assert (depth > 0).mean() > 0.5 and np.isfinite(rgb).all()
