@@ -97,3 +97,9 @@ def total_loss(
     weights = {"rgb": w_rgb, "depth": w_depth, "sdf": w_sdf, "fs": w_fs, "smooth": w_smooth}
     terms["total"] = sum(weights[name] * value for name, value in terms.items())
     return terms
+
+
+def as_floats(terms: dict[str, Tensor]) -> dict[str, float]:
+    """The loss terms as floats, read back from their device in one transfer (one sync on a GPU)."""
+    names = list(terms)
+    return dict(zip(names, torch.stack([terms[k].detach() for k in names]).tolist())) if names else {}

@@ -23,13 +23,14 @@ pytestmark = pytest.mark.usefixtures("taichi_backend")
 
 @contextlib.contextmanager
 def default_device(device: str):
-    """Make ``device`` torch's default for the block (restored after)."""
+    """Make ``device`` torch's default for the block (restored after: the CPU as no default at all, since
+    setting one keeps a device mode that dispatches every tensor method again)."""
     before = torch.get_default_device()
     torch.set_default_device(device)
     try:
         yield
     finally:
-        torch.set_default_device(before)
+        torch.set_default_device(None if before == torch.device("cpu") else before)
 
 
 def test_the_run_device_follows_taichi():
@@ -100,3 +101,65 @@ def test_mapping_ba_and_the_mesh_create_every_tensor_on_the_run_device(tmp_path)
     assert online.keyframes.device == online.field.device == online.ba.device == cpu
     assert len(mesh.faces) > 0 and np.isfinite(mesh.vertices).all()
     assert (depth > 0).mean() > 0.5 and np.isfinite(rgb).all()
+
+
+READBACKS = ("item", "tolist", "cpu", "numpy", "__float__", "__int__", "__bool__")
+"""What reads a tensor's values on the host: on a GPU, each is a transfer and a sync."""
+
+
+@contextlib.contextmanager
+def counted_readbacks(monkeypatch, optimizers):
+    """Count the reads of :data:`READBACKS` in the block, outside the optimisers' steps (Adam's step counts
+    live on the CPU on every device)."""
+    counts = {"n": 0, "on": True}
+    for name in READBACKS:
+        original = getattr(torch.Tensor, name)
+
+        def counting(self, *a, _original=original, **k):
+            counts["n"] += counts["on"]
+            return _original(self, *a, **k)
+
+        monkeypatch.setattr(torch.Tensor, name, counting)
+    for opt in optimizers:
+        step = opt.step
+
+        def quiet(*a, _step=step, **k):
+            counts["on"] = False
+            try:
+                return _step(*a, **k)
+            finally:
+                counts["on"] = True
+
+        monkeypatch.setattr(opt, "step", quiet)
+    yield counts
+    monkeypatch.undo()
+
+
+def test_a_mapping_step_and_a_ba_step_read_back_four_times(tmp_path, monkeypatch):
+    """What a step reads on the host: its losses, in one transfer (six before), and the three emptiness
+    tests of the sample selection (``nn.mapper._loss_samples``: which samples reach a loss); the rays, the
+    network and the pose model stay on the device (the newest frame's rays go to it from the host)."""
+    from taichi_remix.mapping.online import OnlineMap
+    from taichi_remix.pose_store import PoseStore
+    from taichi_remix.volume.coarse import CoarseGrid
+
+    seq = generate(tmp_path / "seq", frames=11, width=80, height=60)
+    cfg = load_config(config="synthetic", overrides=[
+        "mapping.warmup_iterations=1", "mapping.map_every=0", "mapping.rays_per_step=256",
+        "mapping.current_frame_rays=32", "ba.mode=rba", "ba.hidden=16"])
+    coarse = CoarseGrid(cfg.coarse)
+    poses = PoseStore(cfg.mapping.keyframe_every)
+    online = OnlineMap(cfg, coarse, poses, threads=1)
+    frames = list(open_sequence(str(seq)))
+    for f in frames:
+        keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
+        if keyframe is not None:
+            coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
+        online.on_frame(f, f.gt_pose, keyframe)
+    online.ba.step()  # builds the BA's graph pieces once
+    with counted_readbacks(monkeypatch, [online.mapper.optimizer]) as counts:
+        online.mapper.step((frames[-1], frames[-1].gt_pose))
+    assert counts["n"] == 4
+    with counted_readbacks(monkeypatch, [online.ba.optimizer]) as counts:
+        online.ba.step()
+    assert counts["n"] == 4

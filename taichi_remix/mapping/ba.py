@@ -28,6 +28,7 @@ from torch import Tensor
 
 from ..config import Config
 from ..nn.lie import pose_matrix, so3_log
+from ..nn.losses import as_floats
 from ..nn.mapper import mapping_loss
 from ..nn.pose_mlp import FreePoses, PoseMLP
 from ..profiling import section
@@ -170,5 +171,5 @@ class BundleAdjuster(OptimiserState):
                 self.optimizer.step()
         self.steps += 1
         self.step_ms.append(1e3 * (time.perf_counter() - t0))
-        self.last = {k: float(v.detach()) for k, v in terms.items()}
+        self.last = as_floats(terms)
         return self.last

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from ..config import MappingConfig
+from ..nn.losses import as_floats
 from ..nn.mapper import mapping_loss
 from ..profiling import section
 from .field import MixedField, torch_threads
@@ -93,7 +94,7 @@ class Mapper(OptimiserState):
                 self.optimizer.step()
         self.steps += 1
         self.step_ms.append(1e3 * (time.perf_counter() - t0))
-        self.last = {k: float(v.detach()) for k, v in terms.items()}
+        self.last = as_floats(terms)
         self.history.append((self.step_ms[-1], self.last))
         return self.last
 
