@@ -64,27 +64,34 @@ def test_the_default_meta_device_breaks_a_stray_tensor():
         float((torch.zeros(3) + torch.ones(3, device="cpu")).sum())
 
 
-def test_mapping_ba_and_the_mesh_create_every_tensor_on_the_run_device(tmp_path):
+def mapped(folder, overrides: list[str]):
+    """An :class:`~taichi_remix.mapping.online.OnlineMap` fed 11 synthetic 80x60 frames at their true poses
+    (keyframes every 5th, fused into its coarse grid), and the frames."""
     from taichi_remix.mapping.online import OnlineMap
-    from taichi_remix.mapping.mesh import mixed_mesh, render_view
     from taichi_remix.pose_store import PoseStore
     from taichi_remix.volume.coarse import CoarseGrid
 
-    seq = generate(tmp_path / "seq", frames=11, width=80, height=60)
-    cfg = load_config(config="synthetic", overrides=[
-        "mapping.keyframe_every=5", "mapping.warmup_iterations=2", "mapping.map_every=5", "mapping.iterations=2",
-        "mapping.rays_per_step=256", "mapping.current_frame_rays=32", "ba.mode=rba", "ba.iterations=2",
-        "ba.hidden=16"])
+    frames = list(open_sequence(str(generate(folder, frames=11, width=80, height=60))))
+    cfg = load_config(config="synthetic", overrides=["mapping.keyframe_every=5", "mapping.rays_per_step=256",
+                                                     "mapping.current_frame_rays=32", "ba.mode=rba", "ba.hidden=16",
+                                                     *overrides])
     coarse = CoarseGrid(cfg.coarse)
     poses = PoseStore(cfg.mapping.keyframe_every)
-    frames = list(open_sequence(str(seq)))
+    online = OnlineMap(cfg, coarse, poses, threads=1)
+    for f in frames:
+        keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
+        if keyframe is not None:
+            coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
+        online.on_frame(f, f.gt_pose, keyframe)
+    return online, frames
+
+
+def test_mapping_ba_and_the_mesh_create_every_tensor_on_the_run_device(tmp_path):
+    from taichi_remix.mapping.mesh import mixed_mesh, render_view
+
     with default_device("meta"):
-        online = OnlineMap(cfg, coarse, poses, threads=1)
-        for f in frames:
-            keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
-            if keyframe is not None:
-                coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
-            online.on_frame(f, f.gt_pose, keyframe)
+        online, frames = mapped(tmp_path / "seq", ["mapping.warmup_iterations=2", "mapping.map_every=5",
+                                                   "mapping.iterations=2", "ba.iterations=2"])
         assert online.background_step()
         mesh = mixed_mesh(online.field, 0.04, threads=1)
         depth, rgb = render_view(online.field, frames[0].gt_pose, frames[0].intrinsics, search_samples=32,
@@ -139,23 +146,7 @@ def test_a_mapping_step_and_a_ba_step_read_back_four_times(tmp_path, monkeypatch
     """What a step reads on the host: its losses, in one transfer (six before), and the three emptiness
     tests of the sample selection (``nn.mapper._loss_samples``: which samples reach a loss); the rays, the
     network and the pose model stay on the device (the newest frame's rays go to it from the host)."""
-    from taichi_remix.mapping.online import OnlineMap
-    from taichi_remix.pose_store import PoseStore
-    from taichi_remix.volume.coarse import CoarseGrid
-
-    seq = generate(tmp_path / "seq", frames=11, width=80, height=60)
-    cfg = load_config(config="synthetic", overrides=[
-        "mapping.warmup_iterations=1", "mapping.map_every=0", "mapping.rays_per_step=256",
-        "mapping.current_frame_rays=32", "ba.mode=rba", "ba.hidden=16"])
-    coarse = CoarseGrid(cfg.coarse)
-    poses = PoseStore(cfg.mapping.keyframe_every)
-    online = OnlineMap(cfg, coarse, poses, threads=1)
-    frames = list(open_sequence(str(seq)))
-    for f in frames:
-        keyframe = poses.add(f.index, f.gt_pose) if poses.is_keyframe(f.index) else None
-        if keyframe is not None:
-            coarse.integrate(f.index, f.depth, f.rgb, f.intrinsics, f.gt_pose)
-        online.on_frame(f, f.gt_pose, keyframe)
+    online, frames = mapped(tmp_path / "seq", ["mapping.warmup_iterations=1", "mapping.map_every=0"])
     online.ba.step()  # builds the BA's graph pieces once
     with counted_readbacks(monkeypatch, [online.mapper.optimizer]) as counts:
         online.mapper.step((frames[-1], frames[-1].gt_pose))
