@@ -88,7 +88,7 @@ class BundleAdjuster(OptimiserState):
 
     @property
     def device(self) -> torch.device:
-        """Where the pose model, its optimiser state and the base poses live: the keyframe database's device."""
+        """Where the pose model, its optimiser state and the base poses live: the keyframe database's."""
         return self.keyframes.device
 
     def _new_optimizer(self) -> torch.optim.Adam:

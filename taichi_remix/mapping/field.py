@@ -96,9 +96,8 @@ class MixedField(torch.nn.Module):
 
     @property
     def device(self) -> torch.device:
-        """Where the field takes and gives its points and values: its network's device (the CPU without one;
-        the coarse grid's Taichi kernels take tensors on the device Taichi runs on)."""
-        return self.network.grid.table.device if self.network is not None else torch.device("cpu")
+        """Where the field takes its points and gives its values: its network's device, else the run's."""
+        return self.network.grid.table.device if self.network is not None else torch_device()
 
     def coarse_base(self, points: Tensor, clamp: float = 1.0) -> tuple[Tensor, Tensor, Tensor]:
         """(tsdf [N] rescaled and clamped to [-clamp, clamp], rgb [N, 3], valid [N]: all 8 corners
@@ -120,7 +119,7 @@ class MixedField(torch.nn.Module):
         if self.network_only:
             ones = points.new_ones(n)
             out = self.network(points)
-            return FieldValues(out.tsdf, out.rgb, ones, torch.zeros(n, dtype=torch.bool, device=points.device))
+            return FieldValues(out.tsdf, out.rgb, ones, points.new_zeros(n, dtype=torch.bool))
         wide, c_rgb, valid = self.coarse_base(points, clamp=max(1.0, amplification))
         c_tsdf = wide.clamp(-1.0, 1.0) if amplification > 1 else wide
         if self.network is None:

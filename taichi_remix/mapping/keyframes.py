@@ -84,7 +84,8 @@ class KeyframeDatabase:
             keyframes the mapping thread has taken in).
         fraction: share of a keyframe's valid-depth pixels kept (``mapping.keyframe_pixel_fraction``).
         seed: seed of the pixel choice.
-        device: where the rays are kept and drawn (default: the run's, :func:`~taichi_remix.backend.torch_device`).
+        device: where the rays are kept and drawn (default: the run's,
+            :func:`~taichi_remix.backend.torch_device`).
     """
 
     def __init__(self, poses: PoseStore, fraction: float = 0.05, seed: int = 0,
@@ -140,9 +141,10 @@ class KeyframeDatabase:
         self._reserve(self.size + n)
         sl = slice(self.size, self.size + n)
         v, u = np.divmod(pixels, intr.width)
-        self._pixels[sl] = torch.from_numpy(np.stack([u, v], 1).astype(np.int16)).to(self.device)
-        self._depth[sl] = torch.from_numpy(depth.reshape(-1)[pixels].astype(np.float32)).to(self.device)
-        self._rgb[sl] = torch.from_numpy(np.ascontiguousarray(rgb.reshape(-1, 3)[pixels], dtype=np.uint8)).to(self.device)
+        for stored, values in ((self._pixels, np.stack([u, v], 1).astype(np.int16)),
+                               (self._depth, depth.reshape(-1)[pixels].astype(np.float32)),
+                               (self._rgb, np.ascontiguousarray(rgb.reshape(-1, 3)[pixels], dtype=np.uint8))):
+            stored[sl] = torch.from_numpy(values).to(self.device)
         self._kf[sl] = kf
         k = torch.tensor([[intr.fx, intr.fy, intr.cx, intr.cy]], dtype=torch.float64, device=self.device)
         self._intrinsics = torch.cat([self._intrinsics, k])
@@ -192,7 +194,7 @@ class KeyframeDatabase:
 
 def sample_frame(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, pose: np.ndarray, n: int,
                  rng: np.random.Generator, device: torch.device | str = "cpu") -> RayBatch:
-    """``n`` random valid-depth rays of one frame (the current frame's share of a mapping step), on ``device``."""
+    """``n`` random valid-depth rays of one frame, on ``device`` (the current frame's share of a step)."""
     valid = np.flatnonzero(np.isfinite(depth.reshape(-1)) & (depth.reshape(-1) > 0))
     pixels = rng.choice(valid, size=n, replace=len(valid) < n) if len(valid) else valid
     dirs, d, c = frame_rays(depth, rgb, intr, pixels, device)

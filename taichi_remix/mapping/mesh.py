@@ -42,11 +42,16 @@ CHUNK_BRICKS = 8
 """Bricks per chunk edge."""
 
 
+def _on(field: MixedField, points: np.ndarray) -> torch.Tensor:
+    """``points`` as float32 on the field's device."""
+    return torch.from_numpy(np.asarray(points, np.float32)).to(field.device)
+
+
 def _eval(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray]:
     tsdf, rgb = [], []
     with torch.no_grad():
         for i in range(0, len(points), batch):
-            t, c = field(torch.from_numpy(points[i:i + batch].astype(np.float32)).to(field.device))
+            t, c = field(_on(field, points[i:i + batch]))
             tsdf.append(t.cpu().numpy())
             rgb.append(c.cpu().numpy())
     if not tsdf:
@@ -67,7 +72,7 @@ def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.nd
     base, valid = [], []
     with torch.no_grad():
         for i in range(0, len(points), 4 * batch):
-            b, _, v = field.coarse_base(torch.from_numpy(points[i:i + 4 * batch].astype(np.float32)).to(field.device))
+            b, _, v = field.coarse_base(_on(field, points[i:i + 4 * batch]))
             base.append(b.cpu().numpy())
             valid.append(v.cpu().numpy())
     tsdf = np.concatenate(base) if base else np.zeros(0, np.float32)
@@ -145,8 +150,7 @@ def _vertex_colors(field: MixedField, vertices: np.ndarray, batch: int) -> np.nd
     if field.coarse is None or not black.any():
         return rgb
     with torch.no_grad():
-        base = np.concatenate([field.coarse_base(torch.from_numpy(vertices[i:i + batch].astype(np.float32))
-                                                 .to(field.device))[1].cpu().numpy()
+        base = np.concatenate([field.coarse_base(_on(field, vertices[i:i + batch]))[1].cpu().numpy()
                                for i in range(0, len(vertices), batch)])
     base = np.clip(base, 0.0, 1.0)
     coloured = black & ~np.all(base < BLACK, axis=1)
@@ -202,15 +206,13 @@ def render_view(field: MixedField, pose: np.ndarray, intrinsics: Intrinsics, *, 
     ``surface_samples`` stratified samples within ``range_d`` of it (bin centres, no jitter) with the
     paper's weights. Pixel rays are processed ``chunk`` at a time.
     """
-    on = {"device": field.device}
-    dirs_cam = pixel_rays(intrinsics).reshape(-1, 3).astype(np.float32)
-    R = torch.as_tensor(np.asarray(pose)[:3, :3], dtype=torch.float32, **on)
-    t = torch.as_tensor(np.asarray(pose)[:3, 3], dtype=torch.float32, **on)
-    dirs = torch.from_numpy(dirs_cam).to(field.device) @ R.T
+    R = _on(field, np.asarray(pose)[:3, :3])
+    t = _on(field, np.asarray(pose)[:3, 3])
+    dirs = _on(field, pixel_rays(intrinsics).reshape(-1, 3)) @ R.T
     n = dirs.shape[0]
-    depth_out = torch.zeros(n, **on)
-    rgb_out = torch.zeros(n, 3, **on)
-    zs = near + (far - near) * (torch.arange(search_samples, dtype=torch.float32, **on) + 0.5) / search_samples
+    depth_out = dirs.new_zeros(n)
+    rgb_out = dirs.new_zeros(n, 3)
+    zs = near + (far - near) * (torch.arange(search_samples, device=dirs.device) + 0.5) / search_samples
     with torch.no_grad():
         for i in range(0, n, chunk):
             d = dirs[i:i + chunk]

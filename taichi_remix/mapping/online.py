@@ -112,7 +112,8 @@ class OnlineMap:
             with torch.random.fork_rng(devices=[]):  # seeded initial weights, the global generator untouched
                 torch.manual_seed(self.cfg.system.seed)
                 self.field = MixedField.from_config(self.cfg, self.coarse, map_pose[:3, 3],
-                                                    network_only=self.network_only, device=self.keyframes.device)
+                                                    network_only=self.network_only,
+                                                    device=self.keyframes.device)
                 self.mapper = Mapper(self.field, self.keyframes, m, self.cfg.system.seed, threads=self.threads)
                 if self.cfg.ba.mode != "none" and self.field.network is not None:
                     self.ba = BundleAdjuster(self.field, self.keyframes, self.cfg, self.cfg.system.seed,
