@@ -9,7 +9,8 @@ Steps, each under its own time limit so that the whole stays inside ``--budget``
    GPU's used memory is sampled (``nvidia-smi``, every process on the card: the frontend, the mapping
    process and Taichi's pool);
 5. the table: frames/s against the paper's RTX 3090 Ti figures (25 lite, 12 full), ATE, the mesh's F1,
-   peak RSS and GPU memory (paper: 8.0 and 9.8 GB); written to ``OUT/gpu_check.txt`` too.
+   peak RSS and GPU memory (paper: 8.0 and 9.8 GB): as sampled here, and as the run's ``metrics.json``
+   records it (after each mapping step, ``run.peak_gpu_mib``); written to ``OUT/gpu_check.txt`` too.
 
 Open3D, the peer of ``bench/track.py`` and ``bench/online.py``, is not on the GPU machine and its wheel
 does not fit what travels there, so this check has no peer row; run those benches on a machine with it.
@@ -147,11 +148,14 @@ def main() -> None:
         ate = 100 * m["trajectory"]["traj.txt"]["ate"]["rmse_m"]
         f1 = m["mesh"]["mesh.ply"]["f1"]
         gpu_gb = f"{gpu.peak / 1024:6.1f}" if gpu.peak is not None else "   n/a"
+        run_gpu = m["run"].get("peak_gpu_mib")
+        run_gb = f"{run_gpu / 1024:7.1f}" if run_gpu is not None else "    n/a"
         rows.append(f"{preset:6s} {fps:8.2f} {fps / PAPER_FPS[preset]:8.2f} {ate:7.2f} {f1:6.3f} "
-                    f"{m['run']['peak_rss_mib']:8.0f} {gpu_gb} {PAPER_GPU_GB[preset]:8.1f} {wall:7.0f}")
+                    f"{m['run']['peak_rss_mib']:8.0f} {gpu_gb} {run_gb} {PAPER_GPU_GB[preset]:8.1f} "
+                    f"{wall:7.0f}")
     table = [f"gpu_check: {args.frames} frames of a 640x480 Kinect-noise room, arch {args.arch}, "
              f"{time.perf_counter() - start:.0f} s in all (synth {synth_s:.0f} s)", *lines,
-             "preset  frames/s  x paper  ATE cm     F1  RSS MiB  GPU GB  paper GB  wall s", *rows]
+             "preset  frames/s  x paper  ATE cm     F1  RSS MiB  GPU GB  run's GB  paper GB  wall s", *rows]
     text = "\n".join(table)
     (out / "gpu_check.txt").write_text(text + "\n")
     print(text)

@@ -208,6 +208,18 @@ def device_summary(backend: Backend) -> str:
     return f"device {name}, {memory / 2**30:.1f} GiB; torch {torch.__version__} on {torch_device()}"
 
 
+def gpu_memory_used() -> int | None:
+    """Bytes in use on the run's GPU by every process on it (its total less its free memory), or None when
+    the run's tensors are on the CPU. The caller's process must already use the GPU through torch (the
+    query would otherwise create a CUDA context of its own)."""
+    if torch_device().type != "cuda":
+        return None
+    import torch
+
+    free, total = torch.cuda.mem_get_info()
+    return total - free
+
+
 def torch_device() -> torch.device:
     """The device of a run's torch tensors (keyframe rays, the residual network, the pose MLP, their
     optimisers): Taichi's, so that tensors cross to Taichi kernels as ndarrays without copies. CUDA where

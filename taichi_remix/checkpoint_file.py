@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .backend import torch_device
 from .errors import UserError
 from .io.atomic import atomic_path
 
@@ -41,8 +42,8 @@ CHECKPOINT_GLOBALS = frozenset({
     "numpy.random._pcg64.PCG64", "numpy.random._pickle.__bit_generator_ctor",
     "numpy.random._pickle.__generator_ctor", "numpy.random.bit_generator.SeedSequence",
     "numpy.random.bit_generator.__pyx_unpickle_SeedSequence",
-    # torch modules and generators (optimisers are kept as their state_dicts)
-    "torch._C.Generator", "torch.nn.modules.activation.ELU", "torch.nn.modules.activation.ReLU",
+    # torch modules (optimisers are kept as their state_dicts, generators as their states)
+    "torch.nn.modules.activation.ELU", "torch.nn.modules.activation.ReLU",
     "torch.nn.modules.container.Sequential", "torch.nn.modules.linear.Linear",
     # the engine's state
     "taichi_remix.config.BAConfig", "taichi_remix.config.CoarseGridConfig", "taichi_remix.config.Config",
@@ -115,9 +116,11 @@ def save_checkpoint(path: Path, content: dict[str, Any]) -> Path:
     return path
 
 
-def load_checkpoint(path: str | os.PathLike, data: io.BytesIO | None = None):
+def load_checkpoint(path: str | os.PathLike, data: io.BytesIO | None = None,
+                    device: str | torch.device | None = None):
     """The object saved in the checkpoint at ``path`` (by ``torch.save``; or in ``data``, read from it),
-    read by the restricted unpickler.
+    read by the restricted unpickler, with its tensors on ``device`` (default the run's,
+    :func:`~taichi_remix.backend.torch_device`: a run checkpointed on a GPU resumes on a CPU).
 
     Raises:
         UserError: the file names a type or function outside :data:`CHECKPOINT_GLOBALS` (it is not read),
@@ -145,4 +148,5 @@ def load_checkpoint(path: str | os.PathLike, data: io.BytesIO | None = None):
             continue
     allowed += _NUMPY_DTYPES  # an array's dtype is rebuilt as an instance of its numpy.dtypes class
     with torch.serialization.safe_globals(allowed):
-        return torch.load(source, weights_only=True)
+        return torch.load(source, weights_only=True,
+                          map_location=torch_device() if device is None else device)

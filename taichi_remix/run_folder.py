@@ -386,7 +386,9 @@ def run_info(cfg: Config, recon: Reconstruction, wall_s: float, backend: Backend
     """metrics.json's ``run`` entry: frame rates, peak memory, the config hash, untracked frames.
 
     Peak memory is this process's peak resident set plus that of the largest child it waited for (the
-    mapping process): an upper bound of the run's, as the two peaks need not coincide.
+    mapping process): an upper bound of the run's, as the two peaks need not coincide. On a GPU,
+    ``peak_gpu_mib`` is the most memory in use on it after a mapping or BA step (every process on the GPU;
+    :attr:`~taichi_remix.mapping.online.OnlineMap.gpu_peak_bytes`); None on the CPU or without a map.
 
     Args:
         recon: the finished :class:`~taichi_remix.slam.Reconstruction`.
@@ -395,10 +397,12 @@ def run_info(cfg: Config, recon: Reconstruction, wall_s: float, backend: Backend
     n = len(recon.timestamps)
     flagged = recon.frontend.flagged()
     busy = recon.online_map.busy_s if recon.online_map is not None else 0.0
+    gpu = recon.online_map.gpu_peak_bytes if recon.online_map is not None else None
     return {"frames": n, "wall_s": wall_s, "total_fps": n / wall_s if wall_s > 0 else None,
             "tracking_fps": n / recon.frontend_s if recon.frontend_s > 0 else None,
             "mapping_fps": n / busy if busy > 0 else None, "tracking_s": recon.frontend_s, "mapping_s": busy,
             "threaded": recon.threaded, "peak_rss_mib": _peak_rss_mib(),
+            "peak_gpu_mib": gpu / 2**20 if gpu is not None else None,
             "arch": backend.arch, "threads": backend.threads, "config_hash": config_hash(cfg),
             "flagged_frames": {"count": len(flagged), "ranges": frame_ranges(flagged)},
             "depth_out_of_range": {"readings": sum(recon.frontend.out_of_range.values()),

@@ -318,7 +318,7 @@ class Reconstruction:
             ValueError: not a taichi-remix checkpoint.
         """
         with TAICHI_LOCK:
-            state = load_checkpoint(path)
+            state = load_checkpoint(path, device="cpu")  # the parts' tensors go to the run's device
         if not isinstance(state, dict) or not isinstance(state.get("version"), int):
             raise ValueError("not a taichi-remix checkpoint")
         if state["version"] != CHECKPOINT_VERSION:
@@ -417,4 +417,5 @@ class Reconstruction:
         return float(np.clip((self.frontend_s + self.online_map.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 12
+CHECKPOINT_VERSION = 13
+"""Format of :meth:`Reconstruction.checkpoint` (13: the mapper's and BA's generators as their states)."""

@@ -154,3 +154,53 @@ def test_a_mapping_step_and_a_ba_step_read_back_four_times(tmp_path, monkeypatch
     with counted_readbacks(monkeypatch, [online.ba.optimizer]) as counts:
         online.ba.step()
     assert counts["n"] == 4
+
+
+def test_a_checkpoint_is_read_onto_the_run_device(tmp_path, monkeypatch):
+    """Every tensor of a checkpoint is loaded on the run's device (made ``meta`` here, as a GPU run's would be
+    CUDA), whatever device wrote it, unless the caller names one."""
+    import taichi_remix.checkpoint_file as checkpoint_file
+
+    path = checkpoint_file.save_checkpoint(tmp_path / "state.pt", {"rays": torch.ones(3), "n": 1})
+    monkeypatch.setattr(checkpoint_file, "torch_device", lambda: torch.device("meta"))
+    assert checkpoint_file.load_checkpoint(path)["rays"].device == torch.device("meta")
+    assert checkpoint_file.load_checkpoint(path, device="cpu")["rays"].device == torch.device("cpu")
+
+
+def test_a_map_written_on_another_device_resumes_here_and_one_written_here_continues_its_draws(tmp_path,
+                                                                                                monkeypatch):
+    """The mapper's and BA's random generators pickle as their states: restored on the device that wrote
+    them they continue the same draws (deterministic resume); written on another (the state of a CUDA
+    generator, which a CPU cannot build) they are rebuilt on the run's device, seeded from that state."""
+    import taichi_remix.mapping.optimiser_state as optimiser_state
+    from taichi_remix.checkpoint_file import packed, unpacked
+
+    online, frames = mapped(tmp_path / "seq", ["mapping.warmup_iterations=1", "mapping.map_every=0"])
+    same = unpacked(packed(online), tmp_path / "state.pt")
+    for restored, original in ((same.mapper, online.mapper), (same.ba, online.ba)):
+        draws = [torch.rand(4, generator=owner.generator) for owner in (restored, original)]
+        assert torch.equal(*draws)
+    monkeypatch.setattr(optimiser_state, "generator_state", lambda g: ("cuda", g.get_state()))
+    moved, again = (unpacked(packed(online), tmp_path / "state.pt") for _ in range(2))
+    monkeypatch.undo()
+    for owner, twin in ((moved.mapper, again.mapper), (moved.ba, again.ba)):
+        assert owner.generator.device == torch.device("cpu")
+        assert torch.equal(torch.rand(4, generator=owner.generator), torch.rand(4, generator=twin.generator))
+    assert np.isfinite(moved.mapper.step((frames[-1], frames[-1].gt_pose))["total"])
+    assert np.isfinite(moved.ba.step()["total"])
+
+
+def test_the_map_keeps_the_most_gpu_memory_seen_after_a_step(tmp_path, monkeypatch):
+    """On a GPU the map samples the card's used memory after every mapping and BA step and keeps the most
+    (``metrics.json``'s ``run.peak_gpu_mib``); on the CPU there is nothing to sample."""
+    import taichi_remix.mapping.online as online_module
+
+    online, _ = mapped(tmp_path / "seq", ["mapping.warmup_iterations=1", "mapping.map_every=0",
+                                          "mapping.final_iterations=3", "mapping.final_min_iterations=1"])
+    assert online.gpu_peak_bytes is None
+    readings = iter([3 << 20, 9 << 20, 5 << 20])
+    monkeypatch.setattr(online_module, "gpu_memory_used", lambda: next(readings))
+    online.background_step()
+    online.background_step()
+    online.finish()  # one step: 3 less the 2 background steps
+    assert online.gpu_peak_bytes == 9 << 20

@@ -53,6 +53,7 @@ def test_fuse_writes_and_evaluates_the_run_folder_and_eval_recomputes_it(tmp_pat
     info = fused["run"]
     assert info["frames"] == 12 and info["total_fps"] > 0 and info["tracking_fps"] >= info["total_fps"]
     assert info["mapping_fps"] > 0 and info["peak_rss_mib"] > 100
+    assert info["peak_gpu_mib"] is None  # on the CPU
     assert info["config_hash"] == config_hash(load_config(config=run / "config.yaml"))
 
     for name in PICTURES:

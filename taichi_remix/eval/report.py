@@ -238,6 +238,8 @@ def summary(metrics: dict[str, Any]) -> str:
     if info:
         line = (f"{_number(info.get('total_fps'))} frames/s total, tracking {_number(info.get('tracking_fps'))}, "
                 f"mapping {_number(info.get('mapping_fps'))}; peak RSS {_number(info.get('peak_rss_mib'), spec='.0f')} MiB")
+        if info.get("peak_gpu_mib") is not None:
+            line += f", GPU {_number(info['peak_gpu_mib'], spec='.0f')} MiB"
         rows.append(("speed", line))
     width = max((len(k) for k, _ in rows), default=0)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..backend import gpu_memory_used
 from ..config import Config
 from ..geometry import invert, so3_log
 from ..pose_store import PoseStore
@@ -86,6 +87,9 @@ class OnlineMap:
         """Steps of the final pass run (fewer than ``mapping.final_iterations`` when it was stopped)."""
         self.busy_s = 0.0
         """Seconds spent in :meth:`on_frame`."""
+        self.gpu_peak_bytes: int | None = None
+        """The most memory in use on the GPU (every process on it: the frontend's Taichi pool, this map's
+        tensors) seen after a step; None on the CPU."""
         self.activity: Activity | None = None
         """The step running now (None between frames), for progress lines."""
         self.frontend_idle = False
@@ -134,18 +138,25 @@ class OnlineMap:
                 self.mapper.threads = self._threads()
                 with section(label):
                     last = self.mapper.step(current)
-                self.history.append(("map", self.mapper.step_ms[-1], last))
+                self._record("map", self.mapper.step_ms[-1], last)
             if self.ba is not None and ba_steps and len(self.keyframes) >= 2:
                 for i in range(ba_steps):
                     self.activity = Activity("BA", i, ba_steps)
                     self.ba.threads = self._threads()
                     terms = self.ba.step()
                     if terms:
-                        self.history.append(("ba", self.ba.step_ms[-1], terms))
+                        self._record("ba", self.ba.step_ms[-1], terms)
                 self.apply_corrections()
         finally:
             self.activity = None
         return last
+
+    def _record(self, kind: str, ms: float, terms: dict[str, float]) -> None:
+        """Add a step to :attr:`history` and sample the GPU's memory after it."""
+        self.history.append((kind, ms, terms))
+        used = gpu_memory_used()
+        if used is not None:
+            self.gpu_peak_bytes = max(used, self.gpu_peak_bytes or 0)
 
     def background_step(self) -> bool:
         """One mapping step on keyframe rays, on one torch thread, while nothing else is asked of mapping
@@ -159,7 +170,7 @@ class OnlineMap:
         try:
             with section("background"):
                 last = self.mapper.step()
-            self.history.append(("background", self.mapper.step_ms[-1], last))
+            self._record("background", self.mapper.step_ms[-1], last)
         finally:
             self.mapper.threads = self.threads
             self.busy_s += time.perf_counter() - t0
@@ -195,7 +206,7 @@ class OnlineMap:
                     on_step(self.activity)
                 with section("final pass"):
                     last = self.mapper.step()
-                self.history.append(("final", self.mapper.step_ms[-1], last))
+                self._record("final", self.mapper.step_ms[-1], last)
                 self.final_steps_done = i + 1
             if on_step is not None:
                 on_step(Activity("final pass", total, total))

@@ -37,8 +37,9 @@ class BlockData:
         return {name: None if a is None else torch.from_numpy(a) for name, a in arrays.items()}
 
     def __setstate__(self, state: dict) -> None:
+        # .cpu(): a checkpoint's tensors are loaded on the run's device, which may be a GPU
         for name, value in state.items():
-            object.__setattr__(self, name, None if value is None else value.numpy())
+            object.__setattr__(self, name, None if value is None else value.cpu().numpy())
 
 
 @ti.kernel
