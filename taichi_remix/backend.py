@@ -3,7 +3,8 @@
 Everything that needs Taichi calls :func:`init_backend` first; nothing else calls ``ti.init``. The arch
 and thread count come from the arguments, else the environment (``TAICHI_REMIX_ARCH``,
 ``TAICHI_REMIX_THREADS``), else ``auto`` and every core. Compiled kernels are cached on disk
-(``TAICHI_REMIX_CACHE``, else ``$XDG_CACHE_HOME/taichi-remix/kernels``), so later runs skip compilation.
+(``TAICHI_REMIX_CACHE``, else ``$XDG_CACHE_HOME/taichi-remix/kernels``; in the :data:`CACHE_LAYOUT` folder
+there), so later runs skip compilation.
 """
 
 from __future__ import annotations
@@ -109,6 +110,11 @@ class Backend:
 
 _backend: Backend | None = None
 
+CACHE_LAYOUT = "dynamic-cpu-loops"
+"""The subfolder of :func:`kernel_cache_dir` that holds the compiled kernels. Taichi's offline cache key
+leaves out ``make_cpu_multithreading_loop``, so kernels compiled before :func:`init_backend` turned it off
+(with their static split of every loop) would be read back unchanged; a new folder recompiles them."""
+
 
 def kernel_cache_dir() -> Path:
     """The offline kernel cache folder (created on first use)."""
@@ -168,13 +174,21 @@ def init_backend(arch: str | None = None, threads: int | None = None, debug: boo
     import taichi as ti
     from taichi.lang import impl
 
-    cache_dir = kernel_cache_dir()
+    cache_dir = kernel_cache_dir() / CACHE_LAYOUT
     cache_dir.mkdir(parents=True, exist_ok=True)
+    # make_cpu_multithreading_loop=False: Taichi's CPU pass of that name splits every parallel loop into one
+    # contiguous chunk per thread of at least 512 iterations, so a loop of under 1024 ran on one thread (the
+    # hash grid's backward, one iteration per level; the refinement's point chunks) and uneven work (particles
+    # dropped early, rays) left a thread idle. Without it the thread pool hands out blocks as threads free up:
+    # on the 640x480 Kinect room (100 frames, 2 threads, 3 alternating pairs) tracking took 103-136 against
+    # 145-173 ms a frame and fusion 90-104 against 112-123 ms; a mapping step's table backward 24 against 32 ms.
+    # Results do not depend on the split: the kernels' sums run per chunk or per thread of work, not per thread.
     with contextlib.redirect_stdout(io.StringIO()) as said:  # ti.init prints "[Taichi] Starting on arch=..."
         ti.init(arch=ti.cpu if requested == "cpu" else ti.cuda, cpu_max_num_threads=n_threads, debug=debug,
                 offline_cache=os.environ.get("TAICHI_REMIX_OFFLINE_CACHE", "1") != "0",
                 offline_cache_file_path=str(cache_dir), log_level=ti.ERROR, default_fp=ti.f32, default_ip=ti.i32,
-                kernel_profiler=os.environ.get("TAICHI_REMIX_KERNEL_PROFILER") == "1")
+                kernel_profiler=os.environ.get("TAICHI_REMIX_KERNEL_PROFILER") == "1",
+                make_cpu_multithreading_loop=False)
     detail(f"taichi {'.'.join(map(str, ti.__version__))}: {' '.join(said.getvalue().split())}")
     actual = "cuda" if impl.current_cfg().arch == ti.cuda else "cpu"
     if requested != actual:
