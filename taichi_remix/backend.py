@@ -181,8 +181,9 @@ def init_backend(arch: str | None = None, threads: int | None = None, debug: boo
     # hash grid's backward, one iteration per level; the refinement's point chunks) and uneven work (particles
     # dropped early, rays) left a thread idle. Without it the thread pool hands out blocks as threads free up:
     # on the 640x480 Kinect room (100 frames, 2 threads, 3 alternating pairs) tracking took 103-136 against
-    # 145-173 ms a frame and fusion 90-104 against 112-123 ms; a mapping step's table backward 24 against 32 ms.
-    # Results do not depend on the split: the kernels' sums run per chunk or per thread of work, not per thread.
+    # 145-173 ms a frame and fusion 90-104 against 112-123 ms; a mapping step's table backward 24 against
+    # 32 ms. Results do not depend on the split (the kernels sum over chunks of their own, not per thread):
+    # the trajectories came out bit-identical.
     with contextlib.redirect_stdout(io.StringIO()) as said:  # ti.init prints "[Taichi] Starting on arch=..."
         ti.init(arch=ti.cpu if requested == "cpu" else ti.cuda, cpu_max_num_threads=n_threads, debug=debug,
                 offline_cache=os.environ.get("TAICHI_REMIX_OFFLINE_CACHE", "1") != "0",
