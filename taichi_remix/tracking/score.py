@@ -18,7 +18,8 @@ point, yet the exact bound drops them only near the end. With ``drop_sigmas`` > 
 in a fixed random order and a particle is also dropped once its mean paired difference to the current
 pose (per point: |TSDF| - 1 where the point is observed, else 0, minus the same for the pose: exact for
 the penalised fitness while the particle keeps at most the pose's mass) exceeds ``drop_sigmas`` standard
-errors of that mean (finite-population corrected), looking after 64, 128, 256, ... points; a particle
+errors of that mean (finite-population corrected), looking after 32, 64, 96, 128, 192, 256, 384, ... points
+(each time the points scored grew by half, at the end of a run of ``BOUND_EVERY``); a particle
 scored to its last point is judged by its exact fitness. Paired differences of nearby poses vary little,
 so the test decides after a few percent of the points: on the 640x480 room a template's particles were
 dropped after 4-14 % of them (the exact bound: most of them), and the particles it drops that would have
@@ -37,10 +38,14 @@ CHUNK = 1024
 """Particles per launch of :func:`advanced_particles` (the stop test runs between launches)."""
 BOUND_EVERY = 32
 """Points between two tests of a particle's lower bound (and of the paired test)."""
-PAIRED_MIN_POINTS = 64
+PAIRED_MIN_POINTS = 32
 """The paired test first looks after this many points (a standard error needs a sample)..."""
-PAIRED_GROWTH = 2.0
-"""... and then each time the points scored grew by this factor."""
+PAIRED_GROWTH = 1.5
+"""... and then each time the points scored grew by this factor. Against 64 and 2 (``bench/track_study.py``,
+lite, 2 threads, the two settings run in turn on each of six 120-frame 320x240 synthetic sequences), the
+median tracking times summed to 458 against 487 ms (6 %; -19 % to +5 % a sequence: the 10240-particle
+template sees 300 points there, so a first look at 64 came late), at the same ATE (0.06-0.52 cm, each
+within 0.12 cm); 300 640x480 frames of the room: 103 against 112 ms, ATE 0.55 against 0.53 cm."""
 PAIRED_TOLERANCE = 1e-4
 """A mean paired difference up to this (truncation units) is a tie and never drops a particle."""
 _PLAIN, _RECORD, _PAIRED = 0, 1, 2
