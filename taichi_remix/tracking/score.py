@@ -22,9 +22,9 @@ errors of that mean (finite-population corrected), looking after 32, 64, 96, 128
 (each time the points scored grew by half, at the end of a run of ``BOUND_EVERY``); a particle
 scored to its last point is judged by its exact fitness. Paired differences of nearby poses vary little,
 so the test decides after a few percent of the points: on the 640x480 room a template's particles were
-dropped after 4-14 % of them (the exact bound: most of them), and the particles it drops that would have
-improved are near-ties, with a small share of the gain-weighted step (tests/test_tracking_score.py
-bounds it at 5 %).
+dropped after 4-14 % of them when it first looked at 64 (the exact bound: most of them), and the
+particles it drops that would have improved are near-ties, with a small share of the gain-weighted step
+(tests/test_tracking_score.py bounds it at 5 %).
 """
 
 import numpy as np
