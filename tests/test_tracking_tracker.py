@@ -195,3 +195,30 @@ def test_a_tracked_frame_is_turned_to_grey_once_and_remembered_as_from_scratch(s
     scratch = photometric.PhotometricReference(frames[1].rgb, frames[1].depth, frames[1].intrinsics, result.pose)
     assert np.array_equal(reused.reference.channels, scratch.channels)
     assert scratch.channels.dtype == np.float32 and scratch.channels.shape == (120, 160, 3)
+
+
+def test_the_gpu_schedule_launches_a_fixed_set_reads_the_search_once_and_finds_the_same_pose(tmp_path, monkeypatch):
+    """On a GPU the search never reads its state before the end (one chunk is the whole template, and
+    launches after convergence do nothing); run that way on the CPU it must find the same pose."""
+    from taichi_remix.tracking import search as search_module
+
+    frame, volume, _, tracker = _one_frame_map(tmp_path)
+    start = frame.gt_pose.copy()
+    start[:3, 3] += start[:3, :3] @ np.array([0.01, -0.005, 0.008])
+    expected = tracker.track(frame, volume, start)
+    assert expected.iterations < tracker.cfg.iterations  # converged early: later launches must do nothing
+
+    launches, reads = [], []
+    for name in ("_reference", "_score_chunk", "_advance"):
+        kernel = getattr(search_module, name)
+        monkeypatch.setattr(search_module, name, lambda *a, _k=kernel, _n=name: (launches.append(_n), _k(*a))[1])
+    read = search_module.Search.read
+    monkeypatch.setattr(search_module.Search, "read", lambda self: (reads.append(1), read(self))[1])
+    tracker.buffers.in_place = False
+    tracker.buffers.chunk = max(tracker.cfg.pst_sizes)
+    result = tracker.track(frame, volume, start)
+    np.testing.assert_allclose(result.pose, expected.pose, atol=1e-12)
+    np.testing.assert_allclose(result.search_size, expected.search_size, atol=1e-12)
+    assert result.iterations == expected.iterations
+    assert len(reads) == 1  # one search (the fine one), read once at its end
+    assert launches == ["_reference", "_score_chunk", "_advance"] * tracker.cfg.iterations

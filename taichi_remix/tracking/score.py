@@ -9,7 +9,7 @@ voxels need); their total weight is its mass (their count when unweighted). A pa
 gets fitness ``inf``, so it can never win.
 
 The search needs only the particles that beat the current pose, and at most ``max_advanced`` of them in
-template order, so :func:`advanced_particles` scores the template in chunks, in order, until it holds
+template order, so the search (:mod:`.search`) scores the template in chunks, in order, until it holds
 that many, and drops a particle as soon as a lower bound on its (lost-point penalised) fitness exceeds
 the current pose's. Both are exact: the advanced set is the one a full scoring gives.
 
@@ -30,12 +30,9 @@ particles it drops that would have improved are near-ties, with a small share of
 import numpy as np
 import taichi as ti
 
-from ..geometry import make_pose, quat_to_matrix
 from ..volume.query import nearest_tsdf, trilinear_tsdf
 from ..volume.sparse import SparseVolume
 
-CHUNK = 1024
-"""Particles per launch of :func:`advanced_particles` (the stop test runs between launches)."""
 BOUND_EVERY = 32
 """Points between two tests of a particle's lower bound (and of the paired test)."""
 PAIRED_MIN_POINTS = 32
@@ -48,22 +45,20 @@ template sees 300 points there, so a first look at 64 came late), at the same AT
 within 0.12 cm); 300 640x480 frames of the room: 103 against 112 ms, ATE 0.55 against 0.53 cm."""
 PAIRED_TOLERANCE = 1e-4
 """A mean paired difference up to this (truncation units) is a tie and never drops a particle."""
-_PLAIN, _RECORD, _PAIRED = 0, 1, 2
+PLAIN, RECORD, PAIRED = 0, 1, 2
 """Kernel modes: score; score and record each point's penalised value; score with the paired test."""
 
 
-def particle_poses(pose: np.ndarray, rows: np.ndarray, search_size: np.ndarray) -> np.ndarray:
-    """Camera-to-world poses [N, 4, 4] of template ``rows`` [N, 6] scaled by ``search_size`` [6]."""
-    step = np.asarray(rows, np.float64) * np.asarray(search_size, np.float64)
-    qv = step[:, 3:]
-    w = np.sqrt(np.clip(1.0 - np.sum(qv * qv, axis=1, keepdims=True), 0.0, None))
-    R = quat_to_matrix(np.concatenate([qv, w], axis=1)) @ pose[:3, :3]
-    return make_pose(R, pose[:3, 3] + step[:, :3])
-
-
 @ti.func
-def _penalised(total, n, n_ref, lost_cost):
-    """Fitness ``total / n`` with the mass lost relative to ``n_ref`` counted as truncated points."""
+def penalised(total, n, n_ref, lost_cost):
+    """Fitness ``total / n`` with the mass a particle sees less than the current pose (``n_ref``; the point
+    count when unweighted) counted as ``lost_cost`` times that mass of points at |TSDF| = 1.
+
+    The mean over observed points alone rewards poses that push points off the observed surface (behind
+    it, into unobserved voxels): a frame shifted by the truncation along the view then fits well. A full
+    penalty (1) rewards poses that keep the frame on the mapped part of the scene, i.e. that move less
+    than the camera did, since the part of the view that is new is unobserved at the true pose.
+    """
     lost = lost_cost * ti.max(n_ref - n, 0)
     return (total + lost) / ti.max(n + lost, 1e-12)
 
@@ -77,118 +72,125 @@ def _lower_bound(total, n, remaining, n_ref, lost_cost):
     lies at an end of the reachable masses or at ``n_ref``; a particle that cannot keep half the mass of
     the current pose is not counted at all.
     """
-    bound = ti.min(_penalised(total, n, n_ref, lost_cost), _penalised(total, n + remaining, n_ref, lost_cost))
+    bound = ti.min(penalised(total, n, n_ref, lost_cost), penalised(total, n + remaining, n_ref, lost_cost))
     if n < n_ref < n + remaining:
-        bound = ti.min(bound, _penalised(total, n_ref, n_ref, lost_cost))
+        bound = ti.min(bound, penalised(total, n_ref, n_ref, lost_cost))
     if 2 * (n + remaining) < n_ref:
         bound = ti.math.inf
     return bound
 
 
+@ti.func
+def quat_rotation(qv):
+    """The rotation matrix of the unit quaternion with vector part ``qv`` (|qv| <= 1; normalised here)."""
+    qw = ti.sqrt(ti.max(1.0 - qv.dot(qv), 0.0))
+    norm = ti.sqrt(qv.dot(qv) + qw * qw)
+    x, y, z, w = qv[0] / norm, qv[1] / norm, qv[2] / norm, qw / norm
+    return ti.Matrix([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@ti.func
+def perturbed_pose(rows: ti.template(), k, size, R0, t0):
+    """Rotation and translation of particle ``k``: template row ``k`` scaled by ``size`` around (R0, t0)."""
+    dt = ti.Vector([rows[k, 0] * size[0], rows[k, 1] * size[1], rows[k, 2] * size[2]])
+    qv = ti.Vector([rows[k, 3] * size[3], rows[k, 4] * size[4], rows[k, 5] * size[5]])
+    return quat_rotation(qv) @ R0, t0 + dt
+
+
+@ti.func
+def score_points(vol: ti.template(), points: ti.template(), R, t, ref_values: ti.template(), interpolate: ti.template(),
+                 weighted: ti.template(), bounded: ti.template(), mode: ti.template(), limit, n_ref, total_mass,
+                 lost_cost, drop_sigmas):
+    """Score the [M, 4] ``points`` (x, y, z, weight) at (R, t), serially in the calling thread: returns the
+    counted points, their mass, the sum of their (weighted) |TSDF|, the mass of every point scored and
+    whether the particle was dropped (``bounded``: by its lower bound against ``limit``; mode ``PAIRED``:
+    by the paired test against ``ref_values``, which mode ``RECORD`` writes)."""
+    m = points.shape[0]
+    total = 0.0
+    wsum = 0.0  # the valid mass
+    seen = 0.0  # the mass of the points scored so far, valid or not
+    seen2 = 0.0  # ... and the sum of their squared weights (the paired test's effective sample size)
+    diff = 0.0  # the weighted sum of the paired differences to the current pose, and of their squares
+    diff2 = 0.0
+    n = 0
+    dropped = 0
+    start = 0
+    next_test = PAIRED_MIN_POINTS
+    while start < m and not dropped:  # runs of BOUND_EVERY points, the bound tested between runs
+        end = ti.min(start + BOUND_EVERY, m)
+        for i in range(start, end):
+            p = R @ ti.Vector([points[i, 0], points[i, 1], points[i, 2]]) + t
+            ok, value = 0, 0.0
+            if ti.static(interpolate):
+                ok, value = trilinear_tsdf(vol, p)
+            else:
+                ok, value = nearest_tsdf(vol, p)
+            w = points[i, 3] if ti.static(weighted) else 1.0
+            if ti.static(weighted):
+                seen += w
+            if ok:
+                if ti.static(weighted):
+                    total += w * ti.abs(value)
+                    wsum += w
+                else:
+                    total += ti.abs(value)
+                n += 1
+            # A point's paired value is |TSDF| - 1 where it lands on observed voxels, else 0: a sum whose
+            # difference to the current pose's is the (lost-point penalised) fitness difference times
+            # the current pose's mass, for a particle that keeps at most that mass.
+            e = ti.abs(value) - 1.0 if ok else 0.0
+            if ti.static(mode == RECORD):
+                ref_values[i] = e
+            if ti.static(mode == PAIRED):
+                seen2 += w * w
+                d = e - ref_values[i]
+                diff += w * d
+                diff2 += w * d * d
+        if ti.static(not weighted):
+            wsum = ti.cast(n, ti.f32)
+            seen = ti.cast(end, ti.f32)
+        if ti.static(bounded):
+            dropped = _lower_bound(total, wsum, total_mass - seen, n_ref, lost_cost) > limit
+        if ti.static(mode == PAIRED):
+            if next_test <= end < m and not dropped:  # few looks (each can drop a tie by chance); the
+                # last one is left to the exact fitness
+                next_test = ti.cast(next_test * PAIRED_GROWTH, ti.i32)
+                mean = diff / seen
+                var = ti.max(diff2 / seen - mean * mean, 0.0)
+                left = ti.max(1.0 - seen / total_mass, 0.0)  # finite population: 0 once all are scored
+                se = ti.sqrt(var * seen2 / (seen * seen) * left)
+                dropped = mean > drop_sigmas * se + PAIRED_TOLERANCE
+        start = end
+    return n, wsum, total, seen, dropped
+
+
 @ti.kernel
 def _score_kernel(vol: ti.template(), points: ti.types.ndarray(), pose: ti.types.ndarray(),
-                  rows: ti.types.ndarray(), size: ti.types.ndarray(), first: ti.i32, fitness: ti.types.ndarray(),
-                  counts: ti.types.ndarray(), mass: ti.types.ndarray(), ref_values: ti.types.ndarray(),
-                  interpolate: ti.template(), weighted: ti.template(), bounded: ti.template(), mode: ti.template(),
-                  limit: ti.f32, n_ref: ti.f32, total_mass: ti.f32, lost_cost: ti.f32, drop_sigmas: ti.f32):
+                  rows: ti.types.ndarray(), size: ti.types.ndarray(), fitness: ti.types.ndarray(),
+                  counts: ti.types.ndarray(), mass: ti.types.ndarray(), interpolate: ti.template(),
+                  weighted: ti.template()):
     R0 = ti.Matrix([[pose[i, j] for j in range(3)] for i in range(3)])
     t0 = ti.Vector([pose[0, 3], pose[1, 3], pose[2, 3]])
-    m = points.shape[0]
-    for j in range(fitness.shape[0]):  # one thread per particle, a serial loop over the points
-        k = first + j
-        dt = ti.Vector([rows[k, 0] * size[0], rows[k, 1] * size[1], rows[k, 2] * size[2]])
-        qv = ti.Vector([rows[k, 3] * size[3], rows[k, 4] * size[4], rows[k, 5] * size[5]])
-        qw = ti.sqrt(ti.max(1.0 - qv.dot(qv), 0.0))
-        x, y, z = qv[0], qv[1], qv[2]
-        dR = ti.Matrix([[1 - 2 * (y * y + z * z), 2 * (x * y - z * qw), 2 * (x * z + y * qw)],
-                        [2 * (x * y + z * qw), 1 - 2 * (x * x + z * z), 2 * (y * z - x * qw)],
-                        [2 * (x * z - y * qw), 2 * (y * z + x * qw), 1 - 2 * (x * x + y * y)]])
-        R = dR @ R0
-        t = t0 + dt
-        total = 0.0
-        wsum = 0.0  # the valid mass
-        seen = 0.0  # the mass of the points scored so far, valid or not
-        seen2 = 0.0  # ... and the sum of their squared weights (the paired test's effective sample size)
-        diff = 0.0  # the weighted sum of the paired differences to the current pose, and of their squares
-        diff2 = 0.0
-        n = 0
-        dropped = 0
-        start = 0
-        next_test = PAIRED_MIN_POINTS
-        while start < m and not dropped:  # runs of BOUND_EVERY points, the bound tested between runs
-            end = ti.min(start + BOUND_EVERY, m)
-            for i in range(start, end):
-                p = R @ ti.Vector([points[i, 0], points[i, 1], points[i, 2]]) + t
-                ok, value = 0, 0.0
-                if ti.static(interpolate):
-                    ok, value = trilinear_tsdf(vol, p)
-                else:
-                    ok, value = nearest_tsdf(vol, p)
-                w = points[i, 3] if ti.static(weighted) else 1.0
-                if ti.static(weighted):
-                    seen += w
-                if ok:
-                    if ti.static(weighted):
-                        total += w * ti.abs(value)
-                        wsum += w
-                    else:
-                        total += ti.abs(value)
-                    n += 1
-                # A point's paired value is |TSDF| - 1 where it lands on observed voxels, else 0: a sum whose
-                # difference to the current pose's is the (lost-point penalised) fitness difference times
-                # the current pose's mass, for a particle that keeps at most that mass.
-                e = ti.abs(value) - 1.0 if ok else 0.0
-                if ti.static(mode == _RECORD):
-                    ref_values[i] = e
-                if ti.static(mode == _PAIRED):
-                    seen2 += w * w
-                    d = e - ref_values[i]
-                    diff += w * d
-                    diff2 += w * d * d
-            if ti.static(not weighted):
-                wsum = ti.cast(n, ti.f32)
-                seen = ti.cast(end, ti.f32)
-            if ti.static(bounded):
-                dropped = _lower_bound(total, wsum, total_mass - seen, n_ref, lost_cost) > limit
-            if ti.static(mode == _PAIRED):
-                if next_test <= end < m and not dropped:  # few looks (each can drop a tie by chance); the
-                    # last one is left to the exact fitness
-                    next_test = ti.cast(next_test * PAIRED_GROWTH, ti.i32)
-                    mean = diff / seen
-                    var = ti.max(diff2 / seen - mean * mean, 0.0)
-                    left = ti.max(1.0 - seen / total_mass, 0.0)  # finite population: 0 once all are scored
-                    se = ti.sqrt(var * seen2 / (seen * seen) * left)
-                    dropped = mean > drop_sigmas * se + PAIRED_TOLERANCE
-            start = end
-        counts[j] = n
-        mass[j] = wsum
-        fitness[j] = total / wsum if n > 0 and not dropped else ti.math.inf
+    s = ti.Vector([size[d] for d in range(6)])
+    for k in range(fitness.shape[0]):  # one thread per particle, a serial loop over the points
+        R, t = perturbed_pose(rows, k, s, R0, t0)
+        n, wsum, total, _, _ = score_points(vol, points, R, t, points, interpolate, weighted, False, PLAIN,
+                                            0.0, 0.0, 0.0, 0.0, 0.0)
+        counts[k] = n
+        mass[k] = wsum
+        fitness[k] = total / wsum if n > 0 else ti.math.inf
 
 
-def _launch(vol: SparseVolume, points: np.ndarray, pose: np.ndarray, rows: np.ndarray, size: np.ndarray,
-            weighted: bool, first: int, n: int, interpolate: bool, limit: float = np.inf,
-            n_ref: float = 0.0, lost_cost: float = 1.0, ref_values: np.ndarray | None = None, mode: int = _PLAIN,
-            drop_sigmas: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    fitness = np.empty(n, np.float32)
-    counts = np.empty(n, np.int32)
-    mass = np.empty(n, np.float32)
-    if n:
-        total_mass = float(points[:, 3].sum())
-        values = ref_values if ref_values is not None else np.empty(1, np.float32)
-        _score_kernel(vol, points, pose, rows, size, first, fitness, counts, mass, values, interpolate, weighted,
-                      bool(np.isfinite(limit)), mode, limit, n_ref, total_mass, lost_cost, drop_sigmas)
-    return fitness, counts, mass
-
-
-def _inputs(points_cam, pose, rows, search_size, weights):
-    """float32 kernel inputs; the points as [M, 4] rows (x, y, z, weight): the weight is read with its point
-    (a separate weight array cost about 30 % of a launch)."""
+def kernel_points(points_cam: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """The points as the kernels read them: [M, 4] float32 rows (x, y, z, weight), the weight read with
+    its point (a separate weight array cost about 30 % of a launch)."""
     xyz = np.asarray(points_cam, dtype=np.float32).reshape(-1, 3)
     points = np.empty((len(xyz), 4), np.float32)
     points[:, :3] = xyz
     points[:, 3] = 1.0 if weights is None else weights
-    return (points, np.ascontiguousarray(pose, dtype=np.float32), np.ascontiguousarray(rows, dtype=np.float32),
-            np.ascontiguousarray(search_size, dtype=np.float32), weights is not None)
+    return points
 
 
 def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
@@ -206,59 +208,12 @@ def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray,
         interpolate: trilinear instead of nearest-voxel lookups.
         weights: [M] weight of each point in the mean (default: all 1).
     """
-    points, pose32, rows32, size, w = _inputs(points_cam, pose, rows, search_size, weights)
-    return _launch(vol, points, pose32, rows32, size, w, 0, len(rows32), interpolate)
-
-
-def penalise_lost_points(fitness: np.ndarray, mass: np.ndarray, n_ref: float, lost_cost: float = 1.0) -> np.ndarray:
-    """Fitness with the mass a particle sees less than the current pose (``n_ref``; the point count when
-    unweighted) counted as ``lost_cost`` times that mass of points at |TSDF| = 1.
-
-    The mean over observed points alone rewards poses that push points off the observed surface (behind
-    it, into unobserved voxels): a frame shifted by the truncation along the view then fits well. A full
-    penalty (1) rewards poses that keep the frame on the mapped part of the scene, i.e. that move less
-    than the camera did, since the part of the view that is new is unobserved at the true pose.
-    """
-    mass = np.asarray(mass, np.float64)
-    lost = lost_cost * np.maximum(n_ref - mass, 0)
-    with np.errstate(invalid="ignore"):
-        return np.where(mass > 0, (fitness * mass + lost) / np.maximum(mass + lost, 1e-12), np.inf).astype(np.float32)
-
-
-def advanced_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, rows: np.ndarray,
-                       search_size: np.ndarray, max_advanced: int, lost_cost: float = 1.0,
-                       interpolate: bool = False, weights: np.ndarray | None = None, drop_sigmas: float = 0.0
-                       ) -> tuple[float, np.ndarray, np.ndarray]:
-    """The current pose's fitness and the advanced set of a template: the first ``max_advanced``
-    particles in template order whose lost-point penalised fitness beats the current pose (row 0) while
-    they see at least half its mass, as (fitness of row 0, their row indices, their fitness).
-
-    The arguments are those of :func:`score_particles`, with ``lost_cost`` the weight of a lost point.
-    A particle is dropped once its lower bound exceeds the current fitness, and with ``drop_sigmas`` > 0
-    once the paired test finds it worse than the current pose by that many standard errors.
-    """
-    points, pose32, rows32, size, w = _inputs(points_cam, pose, rows, search_size, weights)
-    mode, ref_values = _PLAIN, None
-    if drop_sigmas > 0:  # a fixed random order: every prefix of the points is a fair sample of the frame
-        points = points[np.random.default_rng(len(points)).permutation(len(points))]
-        mode, ref_values = _PAIRED, np.empty(len(points), np.float32)
-    f0, _, m0 = _launch(vol, points, pose32, rows32, size, w, 0, 1, interpolate, ref_values=ref_values,
-                        mode=_RECORD if mode == _PAIRED else _PLAIN)
-    ref, n_ref = float(f0[0]), float(m0[0])  # a current pose that sees nothing: any particle that does wins
-    limit = ref * (1 + 1e-5) + 1e-6  # rounding must not drop a tie-breaker
-    chosen, fits = [], []
-    found = 0
-    for first in range(1, len(rows32), CHUNK):
-        n = min(CHUNK, len(rows32) - first)
-        fit, _, mass = _launch(vol, points, pose32, rows32, size, w, first, n, interpolate, limit, n_ref, lost_cost,
-                               ref_values, mode, drop_sigmas)
-        fit = penalise_lost_points(fit, mass, n_ref, lost_cost)
-        better = np.flatnonzero((fit < ref) & (2 * mass >= n_ref))
-        chosen.append(first + better)
-        fits.append(fit[better])
-        found += len(better)
-        if found >= max_advanced:
-            break
-    idx = np.concatenate(chosen)[:max_advanced] if chosen else np.zeros(0, np.int64)
-    fit = np.concatenate(fits)[:max_advanced] if fits else np.zeros(0, np.float32)
-    return ref, idx, fit
+    rows = np.ascontiguousarray(rows, dtype=np.float32)
+    fitness = np.empty(len(rows), np.float32)
+    counts = np.empty(len(rows), np.int32)
+    mass = np.empty(len(rows), np.float32)
+    if len(rows):
+        _score_kernel(vol, kernel_points(points_cam, weights), np.ascontiguousarray(pose, dtype=np.float32), rows,
+                      np.ascontiguousarray(search_size, dtype=np.float32), fitness, counts, mass, interpolate,
+                      weights is not None)
+    return fitness, counts, mass

@@ -43,7 +43,8 @@ from .photometric import PhotometricReference, grey
 from .points import FramePoints, PointFilter, point_weights
 from .pst import templates
 from .refine import Photometric, refine_pose, refinement_costs
-from .score import advanced_particles, particle_poses, penalise_lost_points, score_particles
+from .score import score_particles
+from .search import Search, SearchBuffers, SearchParams
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,8 @@ class Tracker:
         """``depth_sigma``: the sensor's noise model (zero: unweighted points); ``map_sigma``: the error of
         the volume's own lookups (metres), added in quadrature to the sensor's."""
         self.cfg = cfg
-        self.templates = templates(tuple(cfg.pst_sizes), cfg.templates_per_size, template_cache)
+        self.buffers = SearchBuffers(templates(tuple(cfg.pst_sizes), cfg.templates_per_size, template_cache),
+                                     cfg.max_advanced)
         self.point_filter = PointFilter(cfg.max_depth, cfg.min_normal_cos, depth_sigma=tuple(depth_sigma),
                                         sigma_floor=map_sigma, edge_jump=cfg.edge_jump)
         self.recent_fitness: list[float] = []
@@ -212,37 +214,24 @@ class Tracker:
         iterations in a row lowered their best fitness by less than ``stop_gain`` (on the 640x480 room the
         swarm stops gaining after three or four of lite's 11 iterations; the refinement finishes the job).
         Lookups are trilinear when ``interpolate`` (the coarse grid's wide voxels need it), else nearest-voxel.
+        The iterations run on the device (:mod:`.search`): the host only samples each iteration's points.
         """
         cfg = self.cfg
-        size = np.full(6, init_size)
-        best_fit, _, n_ref = pose_fit if pose_fit is not None else check.fitness(volume, pose, interpolate)
-        best, best_size, gained = pose, size, -1
-        k = -1
+        fit, _, mass = pose_fit if pose_fit is not None else check.fitness(volume, pose, interpolate)
+        patience = cfg.stop_patience if cfg.early_stop else iterations + 1
+        params = SearchParams(cfg.max_advanced, cfg.lost_point_cost, cfg.drop_sigmas, scale, cfg.min_search_size,
+                              cfg.stop_gain, patience)
+        search = Search(self.buffers, volume, pose, np.full(6, init_size), fit, mass, check.points, check.weights,
+                        params, interpolate)
         for k in range(iterations):
             n_particles = cfg.pst_sizes[k % len(cfg.pst_sizes)]
-            rows = self.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
+            rows = self.buffers.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
             with section("points"):
                 points = frame_points.sample(cfg.pixel_strides[k % len(cfg.pixel_strides)], k)
+                weights = point_weights(points[:, 2], self.point_filter)
             with section("score coarse grid" if interpolate else "score"):
-                ref, better, better_fit = advanced_particles(
-                    volume, points, pose, rows, size, cfg.max_advanced, cfg.lost_point_cost, interpolate,
-                    point_weights(points[:, 2], self.point_filter), cfg.drop_sigmas)
-            if len(better) == 0:
-                size = np.maximum(size * 0.5, cfg.min_search_size)
-            else:
-                gain = (ref - better_fit).astype(np.float64)
-                step_rows = (gain[:, None] * rows[better]).sum(axis=0) / gain.sum()
-                pose = particle_poses(pose, step_rows[None], size)[0]
-                step = np.abs(step_rows * size)
-                s_hat = step / max(float(np.linalg.norm(step)), 1e-12)
-                size = scale * float(np.mean(better_fit)) * s_hat + cfg.min_search_size
-                fit, _, mass = check.fitness(volume, pose, interpolate)
-                fit = float(penalise_lost_points(np.float32([fit]), np.float32([mass]), n_ref, cfg.lost_point_cost)[0])
-                if fit < best_fit:
-                    if fit < (1.0 - cfg.stop_gain) * best_fit:
-                        gained = k
-                    best, best_size, best_fit = pose, size, fit
-            if cfg.early_stop and k - gained >= cfg.stop_patience:
+                going = search.iterate(k, rows, points, weights)
+            if not going:
                 break  # the swarm stopped gaining: converged (or stuck)
             TAICHI_LOCK.handover()  # the mapping worker's next Taichi call may run here
-        return best, best_size, k + 1
+        return search.result()
