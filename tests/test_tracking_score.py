@@ -29,14 +29,16 @@ def penalise_lost_points(fitness, mass, n_ref, lost_cost):
     mass = np.asarray(mass, np.float64)
     lost = lost_cost * np.maximum(n_ref - mass, 0)
     with np.errstate(invalid="ignore"):
-        return np.where(mass > 0, (fitness * mass + lost) / np.maximum(mass + lost, 1e-12), np.inf).astype(np.float32)
+        penalised = (fitness * mass + lost) / np.maximum(mass + lost, 1e-12)
+        return np.where(mass > 0, penalised, np.inf).astype(np.float32)
 
 
 def step_of(volume, points, pose, rows, size, max_advanced, lost_cost=1.0, weights=None, drop_sigmas=0.0):
     """One iteration of the device search (scale 1, no size floor)."""
     from taichi_remix.tracking.search import SearchParams, search_step
 
-    params = SearchParams(max_advanced, lost_cost, drop_sigmas, scale=1.0, min_size=0.0, stop_gain=0.0, patience=1)
+    params = SearchParams(max_advanced, lost_cost, drop_sigmas, scale=1.0, min_size=0.0, stop_gain=0.0,
+                          patience=1)
     return search_step(volume, points, pose, rows, size, params, weights=weights)
 
 

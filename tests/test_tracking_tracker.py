@@ -197,7 +197,8 @@ def test_a_tracked_frame_is_turned_to_grey_once_and_remembered_as_from_scratch(s
     assert scratch.channels.dtype == np.float32 and scratch.channels.shape == (120, 160, 3)
 
 
-def test_the_gpu_schedule_launches_a_fixed_set_reads_the_search_once_and_finds_the_same_pose(tmp_path, monkeypatch):
+def test_the_gpu_schedule_launches_a_fixed_set_reads_the_search_once_and_finds_the_same_pose(tmp_path,
+                                                                                             monkeypatch):
     """On a GPU the search never reads its state before the end (one chunk is the whole template, and
     launches after convergence do nothing); run that way on the CPU it must find the same pose."""
     from taichi_remix.tracking import search as search_module
@@ -211,7 +212,8 @@ def test_the_gpu_schedule_launches_a_fixed_set_reads_the_search_once_and_finds_t
     launches, reads = [], []
     for name in ("_reference", "_score_chunk", "_advance"):
         kernel = getattr(search_module, name)
-        monkeypatch.setattr(search_module, name, lambda *a, _k=kernel, _n=name: (launches.append(_n), _k(*a))[1])
+        counted = (lambda *a, _k=kernel, _n=name: (launches.append(_n), _k(*a))[1])
+        monkeypatch.setattr(search_module, name, counted)
     read = search_module.Search.read
     monkeypatch.setattr(search_module.Search, "read", lambda self: (reads.append(1), read(self))[1])
     tracker.buffers.in_place = False

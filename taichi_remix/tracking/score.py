@@ -100,9 +100,9 @@ def perturbed_pose(rows: ti.template(), k, size, R0, t0):
 
 
 @ti.func
-def score_points(vol: ti.template(), points: ti.template(), R, t, ref_values: ti.template(), interpolate: ti.template(),
-                 weighted: ti.template(), bounded: ti.template(), mode: ti.template(), limit, n_ref, total_mass,
-                 lost_cost, drop_sigmas):
+def score_points(vol: ti.template(), points: ti.template(), R, t, ref_values: ti.template(),
+                 interpolate: ti.template(), weighted: ti.template(), bounded: ti.template(),
+                 mode: ti.template(), limit, n_ref, total_mass, lost_cost, drop_sigmas):
     """Score the [M, 4] ``points`` (x, y, z, weight) at (R, t), serially in the calling thread: returns the
     counted points, their mass, the sum of their (weighted) |TSDF|, the mass of every point scored and
     whether the particle was dropped (``bounded``: by its lower bound against ``limit``; mode ``PAIRED``:
@@ -213,7 +213,7 @@ def score_particles(vol: SparseVolume, points_cam: np.ndarray, pose: np.ndarray,
     counts = np.empty(len(rows), np.int32)
     mass = np.empty(len(rows), np.float32)
     if len(rows):
-        _score_kernel(vol, kernel_points(points_cam, weights), np.ascontiguousarray(pose, dtype=np.float32), rows,
-                      np.ascontiguousarray(search_size, dtype=np.float32), fitness, counts, mass, interpolate,
-                      weights is not None)
+        _score_kernel(vol, kernel_points(points_cam, weights), np.ascontiguousarray(pose, dtype=np.float32),
+                      rows, np.ascontiguousarray(search_size, dtype=np.float32), fitness, counts, mass,
+                      interpolate, weights is not None)
     return fitness, counts, mass

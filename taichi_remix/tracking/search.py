@@ -26,8 +26,8 @@ import torch
 
 from ..backend import torch_device
 from ..volume.sparse import SparseVolume
-from .score import (PAIRED, PLAIN, RECORD, kernel_points, penalised, perturbed_pose, quat_rotation, score_particles,
-                    score_points)
+from .score import (PAIRED, PLAIN, RECORD, kernel_points, penalised, perturbed_pose, quat_rotation,
+                    score_particles, score_points)
 
 CHUNK = 1024
 """Particles per scoring launch on the CPU (the host's test for a full advanced set runs between them)."""
@@ -75,8 +75,8 @@ def _reference(vol: ti.template(), points: ti.types.ndarray(), state: ti.types.n
     for _thread in range(1):  # one thread
         if state[DONE] == 0:
             R, t = _pose(state, POSE, ti.f32)
-            n, wsum, total, seen, _ = score_points(vol, points, R, t, ref_values, interpolate, weighted, False, mode,
-                                                   0.0, 0.0, 0.0, 0.0, 0.0)
+            n, wsum, total, seen, _ = score_points(vol, points, R, t, ref_values, interpolate, weighted,
+                                                   False, mode, 0.0, 0.0, 0.0, 0.0, 0.0)
             state[REF] = total / wsum if n > 0 else ti.math.inf
             state[REF_MASS] = wsum
             state[TOTAL_MASS] = seen
@@ -85,9 +85,10 @@ def _reference(vol: ti.template(), points: ti.types.ndarray(), state: ti.types.n
 
 
 @ti.kernel
-def _score_chunk(vol: ti.template(), points: ti.types.ndarray(), rows: ti.types.ndarray(), state: ti.types.ndarray(),
-                 ref_values: ti.types.ndarray(), scores: ti.types.ndarray(), first: ti.i32, n: ti.i32,
-                 interpolate: ti.template(), weighted: ti.template(), mode: ti.template()):
+def _score_chunk(vol: ti.template(), points: ti.types.ndarray(), rows: ti.types.ndarray(),
+                 state: ti.types.ndarray(), ref_values: ti.types.ndarray(), scores: ti.types.ndarray(),
+                 first: ti.i32, n: ti.i32, interpolate: ti.template(), weighted: ti.template(),
+                 mode: ti.template()):
     count = 0
     if state[DONE] == 0 and state[FOUND] < state[MAX_ADVANCED]:
         count = n
@@ -103,8 +104,8 @@ def _score_chunk(vol: ti.template(), points: ti.types.ndarray(), rows: ti.types.
     for j in range(count):  # one thread per particle, a serial loop over the points
         k = first + j
         R, t = perturbed_pose(rows, k, size, R0, t0)
-        c, wsum, total, _, dropped = score_points(vol, points, R, t, ref_values, interpolate, weighted, True, mode,
-                                                  limit, n_ref, total_mass, lost_cost, drop_sigmas)
+        c, wsum, total, _, dropped = score_points(vol, points, R, t, ref_values, interpolate, weighted, True,
+                                                  mode, limit, n_ref, total_mass, lost_cost, drop_sigmas)
         fit = ti.math.inf
         if c > 0 and not dropped:
             fit = penalised(total, wsum, n_ref, lost_cost)
@@ -115,9 +116,9 @@ def _score_chunk(vol: ti.template(), points: ti.types.ndarray(), rows: ti.types.
 
 
 @ti.kernel
-def _advance(vol: ti.template(), check: ti.types.ndarray(), rows: ti.types.ndarray(), state: ti.types.ndarray(),
-             scores: ti.types.ndarray(), chosen: ti.types.ndarray(), k: ti.i32, interpolate: ti.template(),
-             weighted: ti.template()):
+def _advance(vol: ti.template(), check: ti.types.ndarray(), rows: ti.types.ndarray(),
+             state: ti.types.ndarray(), scores: ti.types.ndarray(), chosen: ti.types.ndarray(), k: ti.i32,
+             interpolate: ti.template(), weighted: ti.template()):
     for _thread in range(1):  # one thread: the step is serial
         if state[DONE] == 0:
             ref, n_ref = state[REF], state[REF_MASS]
@@ -153,10 +154,12 @@ def _advance(vol: ti.template(), check: ti.types.ndarray(), rows: ti.types.ndarr
                 for d in ti.static(range(6)):
                     state[SIZE + d] = state[SCALE] * (fit_sum / found) * spread[d] + state[MIN_SIZE]
                 n, wsum, total, _, _ = score_points(vol, check, ti.cast(R, ti.f32), ti.cast(t, ti.f32), check,
-                                                    interpolate, weighted, False, PLAIN, 0.0, 0.0, 0.0, 0.0, 0.0)
+                                                    interpolate, weighted, False, PLAIN, 0.0, 0.0, 0.0, 0.0,
+                                                    0.0)
                 fit = ti.cast(ti.math.inf, ti.f64)
                 if n > 0:
-                    fit = penalised(total, wsum, ti.cast(state[CHECK_MASS], ti.f32), ti.cast(state[LOST_COST], ti.f32))
+                    fit = penalised(total, wsum, ti.cast(state[CHECK_MASS], ti.f32),
+                                    ti.cast(state[LOST_COST], ti.f32))
                 if fit < state[BEST_FIT]:
                     if fit < (1.0 - state[STOP_GAIN]) * state[BEST_FIT]:
                         state[GAINED] = k
@@ -176,14 +179,15 @@ class SearchBuffers:
 
     def __init__(self, templates: dict[int, list[np.ndarray]], max_advanced: int):
         self.device = torch_device()
-        self.templates = {n: [torch.from_numpy(np.ascontiguousarray(t, np.float32)).to(self.device) for t in ts]
-                          for n, ts in templates.items()}
+        self.templates = {n: [torch.from_numpy(np.ascontiguousarray(t, np.float32)).to(self.device)
+                              for t in ts] for n, ts in templates.items()}
         self.scores = torch.empty((max(templates), 2), dtype=torch.float32, device=self.device)
         """[particles, 2]: each scored particle's penalised fitness and mass."""
         self.chosen = torch.zeros(max(max_advanced, 1), dtype=torch.int32, device=self.device)
         """The last step's advanced set (row indices in template order; the state's CHOSEN of them)."""
         self.in_place = self.device.type == "cpu"
-        """The host reads the state where the kernels wrote it, so it can skip launches that would do nothing."""
+        """The host reads the state where the kernels wrote it, so it can skip launches that would do
+        nothing."""
         self.chunk = CHUNK if self.in_place else max(templates)
 
 
@@ -193,8 +197,9 @@ class Search:
     def __init__(self, buffers: SearchBuffers, volume: SparseVolume, pose: np.ndarray, size: np.ndarray,
                  fit: float, mass: float, check_points: np.ndarray, check_weights: np.ndarray | None,
                  params: SearchParams, interpolate: bool):
-        """From ``pose`` with search ``size``, whose fitness and mass on the check points (``check_points`` [M, 3]
-        with ``check_weights``) are ``fit`` and ``mass``; lookups are trilinear when ``interpolate``."""
+        """From ``pose`` with search ``size``, whose fitness and mass on the check points
+        (``check_points`` [M, 3] with ``check_weights``) are ``fit`` and ``mass``; lookups are trilinear
+        when ``interpolate``."""
         self.buffers, self.volume, self.params, self.interpolate = buffers, volume, params, interpolate
         self.weighted = check_weights is not None
         state = np.zeros(STATE_LEN, np.float64)
@@ -220,7 +225,7 @@ class Search:
         b, p = self.buffers, self.params
         points = kernel_points(points_cam, weights)
         mode = PLAIN
-        if p.drop_sigmas > 0:  # a fixed random order: every prefix of the points is a fair sample of the frame
+        if p.drop_sigmas > 0:  # a fixed random order: every prefix of the points is a fair sample
             points = points[np.random.default_rng(len(points)).permutation(len(points))]
             mode = PAIRED
         points = self._to_device(points)
@@ -232,7 +237,8 @@ class Search:
                          min(b.chunk, len(rows) - first), self.interpolate, self.weighted, mode)
             if b.in_place and self.host[FOUND] >= p.max_advanced:
                 break
-        _advance(self.volume, self.check, rows, self.state, b.scores, b.chosen, k, self.interpolate, self.weighted)
+        _advance(self.volume, self.check, rows, self.state, b.scores, b.chosen, k, self.interpolate,
+                 self.weighted)
         return not (b.in_place and self.host[DONE])
 
     def read(self) -> np.ndarray:
@@ -272,7 +278,8 @@ def search_step(volume: SparseVolume, points_cam: np.ndarray, pose: np.ndarray, 
                 search_size: np.ndarray, params: SearchParams, interpolate: bool = False,
                 weights: np.ndarray | None = None) -> Step:
     """One iteration of the search from ``pose`` with template ``rows`` [N, 6] (row 0 = 0) scaled by
-    ``search_size`` on the camera-frame ``points_cam`` [M, 3] (also its check points), as the tracker runs it."""
+    ``search_size`` on the camera-frame ``points_cam`` [M, 3] (also its check points), as the tracker runs
+    it."""
     buffers = SearchBuffers({len(rows): [rows]}, params.max_advanced)
     fit, _, mass = score_particles(volume, points_cam, pose, np.zeros((1, 6), np.float32), np.zeros(6),
                                    interpolate, weights)

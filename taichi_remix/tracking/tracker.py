@@ -219,10 +219,10 @@ class Tracker:
         cfg = self.cfg
         fit, _, mass = pose_fit if pose_fit is not None else check.fitness(volume, pose, interpolate)
         patience = cfg.stop_patience if cfg.early_stop else iterations + 1
-        params = SearchParams(cfg.max_advanced, cfg.lost_point_cost, cfg.drop_sigmas, scale, cfg.min_search_size,
-                              cfg.stop_gain, patience)
-        search = Search(self.buffers, volume, pose, np.full(6, init_size), fit, mass, check.points, check.weights,
-                        params, interpolate)
+        params = SearchParams(cfg.max_advanced, cfg.lost_point_cost, cfg.drop_sigmas, scale,
+                              cfg.min_search_size, cfg.stop_gain, patience)
+        search = Search(self.buffers, volume, pose, np.full(6, init_size), fit, mass, check.points,
+                        check.weights, params, interpolate)
         for k in range(iterations):
             n_particles = cfg.pst_sizes[k % len(cfg.pst_sizes)]
             rows = self.buffers.templates[n_particles][(k // len(cfg.pst_sizes)) % cfg.templates_per_size]
