@@ -199,8 +199,8 @@ def test_a_tracked_frame_is_turned_to_grey_once_and_remembered_as_from_scratch(s
 
 def test_the_gpu_schedule_launches_a_fixed_set_reads_the_search_once_and_finds_the_same_pose(tmp_path,
                                                                                              monkeypatch):
-    """On a GPU the search never reads its state before the end (one chunk is the whole template, and
-    launches after convergence do nothing); run that way on the CPU it must find the same pose."""
+    """On a GPU an iteration is one launch and the search never reads its state before the end (launches
+    after convergence do nothing); run that way on the CPU it must find the same pose."""
     from taichi_remix.tracking import search as search_module
 
     frame, volume, _, tracker = _one_frame_map(tmp_path)
@@ -210,17 +210,16 @@ def test_the_gpu_schedule_launches_a_fixed_set_reads_the_search_once_and_finds_t
     assert expected.iterations < tracker.cfg.iterations  # converged early: later launches must do nothing
 
     launches, reads = [], []
-    for name in ("_reference", "_score_chunk", "_advance"):
+    for name in ("_reference", "_score_chunk", "_advance", "_iteration"):
         kernel = getattr(search_module, name)
         counted = (lambda *a, _k=kernel, _n=name: (launches.append(_n), _k(*a))[1])
         monkeypatch.setattr(search_module, name, counted)
     read = search_module.Search.read
     monkeypatch.setattr(search_module.Search, "read", lambda self: (reads.append(1), read(self))[1])
     tracker.buffers.in_place = False
-    tracker.buffers.chunk = max(tracker.cfg.pst_sizes)
     result = tracker.track(frame, volume, start)
     np.testing.assert_allclose(result.pose, expected.pose, atol=1e-12)
     np.testing.assert_allclose(result.search_size, expected.search_size, atol=1e-12)
     assert result.iterations == expected.iterations
     assert len(reads) == 1  # one search (the fine one), read once at its end
-    assert launches == ["_reference", "_score_chunk", "_advance"] * tracker.cfg.iterations
+    assert launches == ["_iteration"] * tracker.cfg.iterations  # one launch an iteration

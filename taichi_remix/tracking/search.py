@@ -1,21 +1,21 @@
 """The randomized search of a frame's pose, iterated on the run's device (the update rule of
 :class:`.tracker.Tracker`, ROSEFusion's, RemixFusion appendix).
 
-An iteration is three kinds of launch with nothing read back in between:
-- ``_reference`` scores the current pose on the iteration's points (and records their paired values);
-- ``_score_chunk`` scores a chunk of the template's particles (:mod:`.score`); a chunk launched once the
-  advanced set is full does nothing;
-- ``_advance``, one thread, takes the first ``max_advanced`` particles in template order that beat the
+An iteration is three tasks with nothing read back in between:
+- the reference scores the current pose on the iteration's points (and records their paired values);
+- the particles of the template are scored (:mod:`.score`), one thread each;
+- the step, one thread, takes the first ``max_advanced`` particles in template order that beat the
   current pose while seeing at least half its mass, moves the pose by their fitness-gain weighted mean
   step (or halves the search size when none did), sets the new search size, judges the new pose on the
   frame's fixed check points, keeps the best pose so far and decides convergence.
 
-Everything the step reads and writes lives in one float64 state array on the run's device
+Everything they read and write lives in one float64 state array on the run's device
 (:func:`..backend.torch_device`), passed to the kernels as an ndarray; once the search has converged every
-launch does nothing. On the CPU the host reads that array in place at no cost, so it stops launching
-chunks once the set is full and iterations once the search converged; on a GPU one chunk is the whole
-template and the state is read once, at the end.
-"""
+task does nothing. On a GPU an iteration is one launch (``_iteration``) and the state is read once, at the
+end. On the CPU the host reads that array in place at no cost, so each task is a launch of its own, the
+particles in chunks of ``CHUNK``: the host stops launching chunks once the advanced set is full (scoring
+the whole 10240-particle template instead took the apartment's scoring from 34-38 to 46-51 ms a frame)
+and iterations once the search converged."""
 
 
 from dataclasses import dataclass
@@ -68,20 +68,123 @@ def _vector(state: ti.template(), at: ti.template(), dtype: ti.template()):
     return ti.Vector([state[at + d] for d in range(6)], dtype)
 
 
+@ti.func
+def _reference_task(vol: ti.template(), points: ti.template(), state: ti.template(),
+                    ref_values: ti.template(), interpolate: ti.template(), weighted: ti.template(),
+                    mode: ti.template()):
+    """The current pose on the iteration's points (one thread); their paired values recorded for ``mode``."""
+    if state[DONE] == 0:
+        R, t = _pose(state, POSE, ti.f32)
+        n, wsum, total, seen, _ = score_points(vol, points, R, t, ref_values, interpolate, weighted, False,
+                                               ti.static(RECORD if mode == PAIRED else PLAIN), 0.0, 0.0, 0.0,
+                                               0.0, 0.0)
+        state[REF] = total / wsum if n > 0 else ti.math.inf
+        state[REF_MASS] = wsum
+        state[TOTAL_MASS] = seen
+        state[FOUND] = 0
+        state[SCORED] = 1
+
+
+@ti.func
+def _particles_to_score(state: ti.template(), first, n):
+    """``n`` (the particles from ``first`` on) while the search runs and its advanced set is not full,
+    else 0."""
+    count = 0
+    if state[DONE] == 0 and state[FOUND] < state[MAX_ADVANCED]:
+        count = n
+        state[SCORED] = first + n
+    return count
+
+
+@ti.func
+def _particle_task(vol: ti.template(), points: ti.template(), rows: ti.template(), state: ti.template(),
+                   ref_values: ti.template(), scores: ti.template(), k, interpolate: ti.template(),
+                   weighted: ti.template(), mode: ti.template()):
+    """Particle ``k``'s penalised fitness and mass into ``scores``; the advanced set's count grows when it
+    beats the current pose while seeing at least half its mass."""
+    R0, t0 = _pose(state, POSE, ti.f32)
+    ref = ti.cast(state[REF], ti.f32)
+    n_ref = ti.cast(state[REF_MASS], ti.f32)
+    limit = ref * (1 + 1e-5) + 1e-6  # rounding must not drop a tie-breaker
+    lost_cost = ti.cast(state[LOST_COST], ti.f32)
+    R, t = perturbed_pose(rows, k, _vector(state, SIZE, ti.f32), R0, t0)
+    c, wsum, total, _, dropped = score_points(vol, points, R, t, ref_values, interpolate, weighted, True,
+                                              mode, limit, n_ref, ti.cast(state[TOTAL_MASS], ti.f32),
+                                              lost_cost, ti.cast(state[DROP_SIGMAS], ti.f32))
+    fit = ti.math.inf
+    if c > 0 and not dropped:
+        fit = penalised(total, wsum, n_ref, lost_cost)
+    scores[k, 0] = fit
+    scores[k, 1] = wsum
+    if fit < ref and 2 * wsum >= n_ref:
+        ti.atomic_add(state[FOUND], 1)
+
+
+@ti.func
+def _advance_task(vol: ti.template(), check: ti.template(), rows: ti.template(), state: ti.template(),
+                  scores: ti.template(), chosen: ti.template(), k, interpolate: ti.template(),
+                  weighted: ti.template()):
+    """The step of iteration ``k`` (one thread): the advanced set, the move, the new search size, the check
+    points' verdict on the new pose, the best pose so far and convergence."""
+    if state[DONE] == 0:
+        ref, n_ref = state[REF], state[REF_MASS]
+        wanted = ti.cast(state[MAX_ADVANCED], ti.i32)
+        found = 0
+        gain_sum = ti.cast(0.0, ti.f64)
+        fit_sum = ti.cast(0.0, ti.f64)
+        step = ti.Vector.zero(ti.f64, 6)
+        for j in range(1, ti.cast(state[SCORED], ti.i32)):  # template order
+            if found < wanted and scores[j, 0] < ref and 2 * scores[j, 1] >= n_ref:
+                chosen[found] = j
+                gain = ref - scores[j, 0]
+                gain_sum += gain
+                fit_sum += scores[j, 0]
+                step += gain * ti.Vector([rows[j, d] for d in range(6)], ti.f64)
+                found += 1
+        state[CHOSEN] = found
+        size = _vector(state, SIZE, ti.f64)
+        if found == 0:  # nothing improved: search closer
+            for d in ti.static(range(6)):
+                state[SIZE + d] = ti.max(size[d] * 0.5, state[MIN_SIZE])
+        else:
+            move = step / gain_sum * size
+            R0, t0 = _pose(state, POSE, ti.f64)
+            R = quat_rotation(ti.Vector([move[3], move[4], move[5]])) @ R0
+            t = t0 + ti.Vector([move[0], move[1], move[2]])
+            spread = ti.abs(move)
+            spread /= ti.max(spread.norm(), 1e-12)
+            for i in ti.static(range(3)):
+                state[POSE + 9 + i] = t[i]
+                for c in ti.static(range(3)):
+                    state[POSE + 3 * i + c] = R[i, c]
+            for d in ti.static(range(6)):
+                state[SIZE + d] = state[SCALE] * (fit_sum / found) * spread[d] + state[MIN_SIZE]
+            n, wsum, total, _, _ = score_points(vol, check, ti.cast(R, ti.f32), ti.cast(t, ti.f32), check,
+                                                interpolate, weighted, False, PLAIN, 0.0, 0.0, 0.0, 0.0,
+                                                0.0)
+            fit = ti.cast(ti.math.inf, ti.f64)
+            if n > 0:
+                fit = penalised(total, wsum, ti.cast(state[CHECK_MASS], ti.f32),
+                                ti.cast(state[LOST_COST], ti.f32))
+            if fit < state[BEST_FIT]:
+                if fit < (1.0 - state[STOP_GAIN]) * state[BEST_FIT]:
+                    state[GAINED] = k
+                state[BEST_FIT] = fit
+                for i in ti.static(range(12)):
+                    state[BEST_POSE + i] = state[POSE + i]
+                for d in ti.static(range(6)):
+                    state[BEST_SIZE + d] = state[SIZE + d]
+        if k - state[GAINED] >= state[PATIENCE]:
+            state[DONE] = 1  # the swarm stopped gaining: converged (or stuck)
+        state[ITERATIONS] = k + 1
+
+
 @ti.kernel
 def _reference(vol: ti.template(), points: ti.types.ndarray(), state: ti.types.ndarray(),
                ref_values: ti.types.ndarray(), interpolate: ti.template(), weighted: ti.template(),
                mode: ti.template()):
-    for _thread in range(1):  # one thread
-        if state[DONE] == 0:
-            R, t = _pose(state, POSE, ti.f32)
-            n, wsum, total, seen, _ = score_points(vol, points, R, t, ref_values, interpolate, weighted,
-                                                   False, mode, 0.0, 0.0, 0.0, 0.0, 0.0)
-            state[REF] = total / wsum if n > 0 else ti.math.inf
-            state[REF_MASS] = wsum
-            state[TOTAL_MASS] = seen
-            state[FOUND] = 0
-            state[SCORED] = 1
+    for _thread in range(1):
+        _reference_task(vol, points, state, ref_values, interpolate, weighted, mode)
 
 
 @ti.kernel
@@ -89,88 +192,32 @@ def _score_chunk(vol: ti.template(), points: ti.types.ndarray(), rows: ti.types.
                  state: ti.types.ndarray(), ref_values: ti.types.ndarray(), scores: ti.types.ndarray(),
                  first: ti.i32, n: ti.i32, interpolate: ti.template(), weighted: ti.template(),
                  mode: ti.template()):
-    count = 0
-    if state[DONE] == 0 and state[FOUND] < state[MAX_ADVANCED]:
-        count = n
-        state[SCORED] = first + n
-    R0, t0 = _pose(state, POSE, ti.f32)
-    size = _vector(state, SIZE, ti.f32)
-    ref = ti.cast(state[REF], ti.f32)
-    n_ref = ti.cast(state[REF_MASS], ti.f32)
-    limit = ref * (1 + 1e-5) + 1e-6  # rounding must not drop a tie-breaker
-    total_mass = ti.cast(state[TOTAL_MASS], ti.f32)
-    lost_cost = ti.cast(state[LOST_COST], ti.f32)
-    drop_sigmas = ti.cast(state[DROP_SIGMAS], ti.f32)
+    count = _particles_to_score(state, first, n)
     for j in range(count):  # one thread per particle, a serial loop over the points
-        k = first + j
-        R, t = perturbed_pose(rows, k, size, R0, t0)
-        c, wsum, total, _, dropped = score_points(vol, points, R, t, ref_values, interpolate, weighted, True,
-                                                  mode, limit, n_ref, total_mass, lost_cost, drop_sigmas)
-        fit = ti.math.inf
-        if c > 0 and not dropped:
-            fit = penalised(total, wsum, n_ref, lost_cost)
-        scores[k, 0] = fit
-        scores[k, 1] = wsum
-        if fit < ref and 2 * wsum >= n_ref:
-            ti.atomic_add(state[FOUND], 1)
+        _particle_task(vol, points, rows, state, ref_values, scores, first + j, interpolate, weighted, mode)
 
 
 @ti.kernel
 def _advance(vol: ti.template(), check: ti.types.ndarray(), rows: ti.types.ndarray(),
              state: ti.types.ndarray(), scores: ti.types.ndarray(), chosen: ti.types.ndarray(), k: ti.i32,
              interpolate: ti.template(), weighted: ti.template()):
-    for _thread in range(1):  # one thread: the step is serial
-        if state[DONE] == 0:
-            ref, n_ref = state[REF], state[REF_MASS]
-            wanted = ti.cast(state[MAX_ADVANCED], ti.i32)
-            found = 0
-            gain_sum = ti.cast(0.0, ti.f64)
-            fit_sum = ti.cast(0.0, ti.f64)
-            step = ti.Vector.zero(ti.f64, 6)
-            for j in range(1, ti.cast(state[SCORED], ti.i32)):  # template order
-                if found < wanted and scores[j, 0] < ref and 2 * scores[j, 1] >= n_ref:
-                    chosen[found] = j
-                    gain = ref - scores[j, 0]
-                    gain_sum += gain
-                    fit_sum += scores[j, 0]
-                    step += gain * ti.Vector([rows[j, d] for d in range(6)], ti.f64)
-                    found += 1
-            state[CHOSEN] = found
-            size = _vector(state, SIZE, ti.f64)
-            if found == 0:  # nothing improved: search closer
-                for d in ti.static(range(6)):
-                    state[SIZE + d] = ti.max(size[d] * 0.5, state[MIN_SIZE])
-            else:
-                move = step / gain_sum * size
-                R0, t0 = _pose(state, POSE, ti.f64)
-                R = quat_rotation(ti.Vector([move[3], move[4], move[5]])) @ R0
-                t = t0 + ti.Vector([move[0], move[1], move[2]])
-                spread = ti.abs(move)
-                spread /= ti.max(spread.norm(), 1e-12)
-                for i in ti.static(range(3)):
-                    state[POSE + 9 + i] = t[i]
-                    for c in ti.static(range(3)):
-                        state[POSE + 3 * i + c] = R[i, c]
-                for d in ti.static(range(6)):
-                    state[SIZE + d] = state[SCALE] * (fit_sum / found) * spread[d] + state[MIN_SIZE]
-                n, wsum, total, _, _ = score_points(vol, check, ti.cast(R, ti.f32), ti.cast(t, ti.f32), check,
-                                                    interpolate, weighted, False, PLAIN, 0.0, 0.0, 0.0, 0.0,
-                                                    0.0)
-                fit = ti.cast(ti.math.inf, ti.f64)
-                if n > 0:
-                    fit = penalised(total, wsum, ti.cast(state[CHECK_MASS], ti.f32),
-                                    ti.cast(state[LOST_COST], ti.f32))
-                if fit < state[BEST_FIT]:
-                    if fit < (1.0 - state[STOP_GAIN]) * state[BEST_FIT]:
-                        state[GAINED] = k
-                    state[BEST_FIT] = fit
-                    for i in ti.static(range(12)):
-                        state[BEST_POSE + i] = state[POSE + i]
-                    for d in ti.static(range(6)):
-                        state[BEST_SIZE + d] = state[SIZE + d]
-            if k - state[GAINED] >= state[PATIENCE]:
-                state[DONE] = 1  # the swarm stopped gaining: converged (or stuck)
-            state[ITERATIONS] = k + 1
+    for _thread in range(1):
+        _advance_task(vol, check, rows, state, scores, chosen, k, interpolate, weighted)
+
+
+@ti.kernel
+def _iteration(vol: ti.template(), points: ti.types.ndarray(), rows: ti.types.ndarray(),
+               state: ti.types.ndarray(), ref_values: ti.types.ndarray(), scores: ti.types.ndarray(),
+               chosen: ti.types.ndarray(), check: ti.types.ndarray(), k: ti.i32, interpolate: ti.template(),
+               weighted: ti.template(), mode: ti.template()):
+    """A whole iteration in one launch (the GPU's schedule): its loops run in order."""
+    for _thread in range(1):
+        _reference_task(vol, points, state, ref_values, interpolate, weighted, mode)
+    count = _particles_to_score(state, 1, rows.shape[0] - 1)
+    for j in range(count):
+        _particle_task(vol, points, rows, state, ref_values, scores, 1 + j, interpolate, weighted, mode)
+    for _thread in range(1):
+        _advance_task(vol, check, rows, state, scores, chosen, k, interpolate, weighted)
 
 
 class SearchBuffers:
@@ -187,8 +234,7 @@ class SearchBuffers:
         """The last step's advanced set (row indices in template order; the state's CHOSEN of them)."""
         self.in_place = self.device.type == "cpu"
         """The host reads the state where the kernels wrote it, so it can skip launches that would do
-        nothing."""
-        self.chunk = CHUNK if self.in_place else max(templates)
+        nothing (the CPU's schedule; else an iteration is one launch)."""
 
 
 class Search:
@@ -230,16 +276,19 @@ class Search:
             mode = PAIRED
         points = self._to_device(points)
         ref_values = torch.empty(len(points) if mode == PAIRED else 1, dtype=torch.float32, device=b.device)
-        _reference(self.volume, points, self.state, ref_values, self.interpolate, self.weighted,
-                   RECORD if mode == PAIRED else PLAIN)
-        for first in range(1, len(rows), b.chunk):
+        if not b.in_place:
+            _iteration(self.volume, points, rows, self.state, ref_values, b.scores, b.chosen, self.check, k,
+                       self.interpolate, self.weighted, mode)
+            return True
+        _reference(self.volume, points, self.state, ref_values, self.interpolate, self.weighted, mode)
+        for first in range(1, len(rows), CHUNK):
             _score_chunk(self.volume, points, rows, self.state, ref_values, b.scores, first,
-                         min(b.chunk, len(rows) - first), self.interpolate, self.weighted, mode)
-            if b.in_place and self.host[FOUND] >= p.max_advanced:
+                         min(CHUNK, len(rows) - first), self.interpolate, self.weighted, mode)
+            if self.host[FOUND] >= p.max_advanced:
                 break
         _advance(self.volume, self.check, rows, self.state, b.scores, b.chosen, k, self.interpolate,
                  self.weighted)
-        return not (b.in_place and self.host[DONE])
+        return not self.host[DONE]
 
     def read(self) -> np.ndarray:
         """The state on the host (a transfer on a GPU)."""
