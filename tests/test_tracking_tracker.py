@@ -223,3 +223,25 @@ def test_the_gpu_schedule_launches_a_fixed_set_reads_the_search_once_and_finds_t
     assert result.iterations == expected.iterations
     assert len(reads) == 1  # one search (the fine one), read once at its end
     assert launches == ["_iteration"] * tracker.cfg.iterations  # one launch an iteration
+
+
+def test_a_checkpointed_tracker_holds_no_device_buffers_and_tracks_the_same_after_loading(tmp_path):
+    """The search's buffers are rebuilt on the loading run's device; a tracker saved before the search ran
+    on the device (its templates in the file, no cache folder) loads too."""
+    from taichi_remix.checkpoint_file import packed, unpacked
+    from taichi_remix.tracking.tracker import Tracker
+
+    frame, volume, _, tracker = _one_frame_map(tmp_path)
+    start = frame.gt_pose.copy()
+    start[:3, 3] += start[:3, :3] @ np.array([0.01, -0.005, 0.008])
+    saved = packed(tracker)
+    assert "buffers" not in tracker.__getstate__()
+    loaded = unpacked(saved, tmp_path / "state.pt")
+    assert loaded.buffers is not tracker.buffers
+    again = loaded.track(frame, volume, start).pose
+    np.testing.assert_allclose(again, tracker.track(frame, volume, start).pose, atol=1e-12)
+    earlier = {k: v for k, v in tracker.__getstate__().items() if k != "template_cache"}
+    earlier["templates"] = {n: [t.cpu().numpy() for t in ts] for n, ts in tracker.buffers.templates.items()}
+    old = Tracker.__new__(Tracker)
+    old.__setstate__(earlier)
+    assert not hasattr(old, "templates") and set(old.buffers.templates) == set(tracker.cfg.pst_sizes)

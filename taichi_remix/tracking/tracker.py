@@ -96,8 +96,9 @@ class Tracker:
         """``depth_sigma``: the sensor's noise model (zero: unweighted points); ``map_sigma``: the error of
         the volume's own lookups (metres), added in quadrature to the sensor's."""
         self.cfg = cfg
-        self.buffers = SearchBuffers(templates(tuple(cfg.pst_sizes), cfg.templates_per_size, template_cache),
-                                     cfg.max_advanced)
+        self.template_cache = None if template_cache is None else str(template_cache)
+        """Folder of the template cache (None: the default one)."""
+        self.buffers = self._buffers()
         self.point_filter = PointFilter(cfg.max_depth, cfg.min_normal_cos, depth_sigma=tuple(depth_sigma),
                                         sigma_floor=map_sigma, edge_jump=cfg.edge_jump)
         self.recent_fitness: list[float] = []
@@ -107,6 +108,23 @@ class Tracker:
         """The last frame passed to :meth:`remember` (the photometric term's reference)."""
         self._grey: tuple[int, np.ndarray] | None = None
         """(index, grey levels) of the frame :meth:`track` last read grey levels of, for :meth:`remember`."""
+
+    def _buffers(self) -> SearchBuffers:
+        cfg = self.cfg
+        return SearchBuffers(templates(tuple(cfg.pst_sizes), cfg.templates_per_size, self.template_cache),
+                             cfg.max_advanced)
+
+    def __getstate__(self) -> dict:
+        """The tracker without its device buffers: a checkpoint holds none, and a resumed run rebuilds them
+        on its own device."""
+        return {k: v for k, v in self.__dict__.items() if k != "buffers"}
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        state.pop("templates", None)  # checkpoints written before the search ran on the device held these
+        state.setdefault("template_cache", None)
+        self.__dict__.update(state)
+        self.buffers = self._buffers()
 
     def remember(self, frame: Frame, pose: np.ndarray) -> None:
         """Keep ``frame`` at ``pose`` (a well-tracked or placed frame) as the next frame's photometric reference."""
