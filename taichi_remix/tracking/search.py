@@ -25,6 +25,7 @@ import taichi as ti
 import torch
 
 from ..backend import torch_device
+from ..geometry import make_pose
 from ..volume.sparse import SparseVolume
 from .score import (PAIRED, PLAIN, RECORD, kernel_points, penalised, perturbed_pose, quat_rotation,
                     score_particles, score_points)
@@ -301,10 +302,7 @@ class Search:
 
 
 def _pose_matrix(state: np.ndarray, at: int) -> np.ndarray:
-    pose = np.eye(4)
-    pose[:3, :3] = state[at:at + 9].reshape(3, 3)
-    pose[:3, 3] = state[at + 9:at + 12]
-    return pose
+    return make_pose(state[at:at + 9].reshape(3, 3), state[at + 9:at + 12])
 
 
 @dataclass(frozen=True)
