@@ -30,7 +30,8 @@ def tsdf_loss(tsdf: Tensor, z: Tensor, depth: Tensor, trunc: float) -> Tensor:
 
     The target of a sample is ``(d - z) / trunc`` in the field's truncation units; the squared error is
     measured in metres^2 (``trunc**2`` times the error in truncation units), as the authors' code does
-    and the weight 1000 expects. Averaged per ray, then over the rays with band samples.
+    (``mapping.w_sdf`` says how that balances the free-space loss). Averaged per ray, then over the rays
+    with band samples.
 
     Args:
         tsdf: [R, S] field TSDF in truncation units.

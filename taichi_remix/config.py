@@ -224,9 +224,13 @@ class MappingConfig:
     w_depth: float = 0.1
     """Weight of the depth rendering loss."""
     w_sdf: float = 1000.0
-    """Weight of the approximate TSDF loss inside the truncation band."""
+    """Weight of the approximate TSDF loss inside the truncation band. Its error is in metres^2, so per
+    truncation unit squared it weighs ``w_sdf * residual.trunc**2``: 2.5 at 5 cm, a quarter of ``w_fs``,
+    which keeps silhouettes sharp on exact depth. The Kinect configs (``tum``, ``synthetic``) set 4000,
+    the two terms level (Co-SLAM's balance at its truncations): where the noise exceeds the truncation
+    (Kinect v1 at 4-6 m) the deeper readings of a surface no longer erase it (see ``tum.yaml``)."""
     w_fs: float = 10.0
-    """Weight of the free-space loss in front of the band."""
+    """Weight of the free-space loss in front of the band (in truncation units)."""
     w_smooth: float = 1e-6
     """Weight of the hash-feature smoothness loss (1e-6 rooms to 1e-3 buildings)."""
 

@@ -4,3 +4,6 @@ tracking:
   init_search_size: 0.02
 moving_volume:
   voxel_size: 0.01
+mapping:
+  # Kinect-like depth: the band as heavy as free space (see tum.yaml).
+  w_sdf: 4000.0
