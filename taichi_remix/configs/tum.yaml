@@ -18,6 +18,6 @@ mapping:
   # The TSDF band as heavy as free space per truncation unit (see MappingConfig.w_sdf): Kinect noise
   # exceeds the 5 cm truncation beyond about 4 m, and at 1000 the deeper readings of a surface erased
   # it. bench/meshes.py (deterministic, lite, tracked poses), 1000 -> 4000: deep hall (120 frames)
-  # F1 0.914 -> 0.926, accuracy 1.73 -> 1.62 cm, completion 2.69 -> 2.32 cm; 640x480 room (300 frames,
-  # bench/online.py's run) F1 0.979 -> 0.982; rendered PSNR 0.25-0.4 dB lower.
+  # F1 0.914 -> 0.926, accuracy 1.73 -> 1.62 cm, completion 2.69 -> 2.32 cm; the 640x480 Kinect room
+  # (300 frames, `fuse --preset lite` then `eval`) F1 0.979 -> 0.982; rendered PSNR 0.25-0.4 dB lower.
   w_sdf: 4000.0
