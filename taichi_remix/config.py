@@ -187,6 +187,11 @@ class MappingConfig:
     keyframe_pixel_fraction: float = 0.2
     """Fraction of a keyframe's valid-depth pixels kept in the database (see
     :class:`~taichi_remix.mapping.keyframes.KeyframeDatabase` for why a fifth)."""
+    attach_frames: bool = True
+    """Attach every other fused frame to the latest keyframe: the database keeps the same share of the
+    pixels it adds (those the keyframe did not see within ``residual.trunc``), and they move with the
+    keyframe under bundle adjustment (off: frames between keyframes reach the field only as one mapping
+    step's current-frame rays)."""
     map_every: int = 5
     """Run mapping (and BA) every this many frames (100 in lite)."""
     iterations: int = 5

@@ -186,7 +186,11 @@ def check_config(cfg: Config, sources: dict[str, str] | None = None) -> None:
 HASH_COPIES = 4
 """Copies of the hash tables a run holds: the weights, their gradients and Adam's two moments."""
 KEYFRAME_RAY_BYTES = 2 * 2 + 4 + 3 + 4
-"""Bytes of one stored keyframe ray: pixel (int16 u, v), depth (float32), colour (uint8), keyframe (int32)."""
+"""Bytes of one stored keyframe ray: pixel (int16 u, v), depth (float32), colour (uint8), view (int32)."""
+ATTACHED_SHARE = 0.25
+"""Rays the frames attached to keyframes add (``mapping.attach_frames``: the pixels their keyframe did not
+see), as a share of the keyframes' own: 6, 10 and 18 % on the 3DMatch fixture, the Kinect hall and the
+Kinect apartment."""
 KEYFRAME_PIXEL_BYTES = 4 * (1 + 3)
 """Bytes per kept pixel of the coarse grid's keyframe images (depth and colour, for re-integration)."""
 MEMORY_SHARE = 0.8
@@ -221,8 +225,9 @@ def planned_memory(cfg: Config, frames: int, width: int, height: int) -> dict[st
     if r.enabled:
         planned["residual.hash_log2_table_size"] = (HASH_COPIES * r.hash_levels * 2**r.hash_log2_table_size
                                                     * r.hash_features * 4)
+        attached = 1.0 + (ATTACHED_SHARE if cfg.mapping.attach_frames else 0.0)
         planned["mapping.keyframe_pixel_fraction"] = int(keyframes * cfg.mapping.keyframe_pixel_fraction
-                                                         * width * height * KEYFRAME_RAY_BYTES)
+                                                         * attached * width * height * KEYFRAME_RAY_BYTES)
     return planned
 
 

@@ -346,7 +346,7 @@ def _map_frame(online_map: OnlineMap, frame: Frame, map_pose: np.ndarray, keyfra
         poses.add(frame.index, tracked_pose, pose=map_pose)
         online_map.coarse.integrate(frame.index, frame.depth, frame.rgb, frame.intrinsics, map_pose)
     version = poses.version
-    losses = online_map.on_frame(frame, map_pose, keyframe)
+    losses = online_map.on_frame(frame, map_pose, keyframe, tracked=tracked_pose)
     corrected = ([kf.pose for kf in poses.keyframes], poses.correction) if poses.version != version else None
     return losses, corrected
 

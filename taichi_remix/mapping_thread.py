@@ -45,10 +45,10 @@ class MappingThread:
             job = self.jobs.get()
             if job is None:
                 return
-            frame, map_pose, keyframe = job
+            frame, map_pose, keyframe, tracked_pose = job
             try:
                 if self.error is None:
-                    losses = self.online_map.on_frame(frame, map_pose, keyframe)
+                    losses = self.online_map.on_frame(frame, map_pose, keyframe, tracked=tracked_pose)
                     if losses is not None:
                         self.last = losses
             except BaseException as e:  # handed to the frontend thread, which re-raises it
@@ -78,13 +78,12 @@ class MappingThread:
 
     def submit(self, frame: Frame, map_pose: np.ndarray, keyframe: int | None, tracked_pose: np.ndarray | None = None,
                on_mapping: Callable[[Activity | None], None] | None = None) -> dict[str, float] | None:
-        """Queue a frame (:meth:`OnlineMap.on_frame`'s arguments; the tracked pose, which the pose store
-        shared with the frontend has); block while the oldest unfinished frame is ``max_lead`` frames behind
-        it. Returns the losses the worker reported since the last call."""
+        """Queue a frame (:meth:`OnlineMap.on_frame`'s arguments and its tracked pose); block while the
+        oldest unfinished frame is ``max_lead`` frames behind it. Returns the losses the worker reported since the last call."""
         self._raise()
         with self.cond:
             self.pending.append(frame.index)
-            self.jobs.put((frame, map_pose, keyframe))
+            self.jobs.put((frame, map_pose, keyframe, tracked_pose))
             self._wait(lambda: not self.pending or frame.index - self.pending[0] < self.max_lead
                        or self.error is not None, on_mapping)
         self._raise()

@@ -151,7 +151,7 @@ class Reconstruction:
                 if warm_up:  # this frame may have started it: the frontend waits for it (see the module note)
                     self._worker.drain(self.on_mapping)
             else:
-                losses = self.online_map.on_frame(frame, map_pose, keyframe)
+                losses = self.online_map.on_frame(frame, map_pose, keyframe, tracked=tracked.pose)
         return Progress(tracked, frame, losses)
 
     def _start_worker(self) -> "MappingThread | MappingProcess":

@@ -153,7 +153,8 @@ def test_every_numeric_key_has_a_range():
 
 
 def test_memory_a_config_plans_is_checked_against_the_machine():
-    from taichi_remix.config_checks import HASH_COPIES, KEYFRAME_RAY_BYTES, check_memory, planned_memory
+    from taichi_remix.config_checks import (ATTACHED_SHARE, HASH_COPIES, KEYFRAME_RAY_BYTES, check_memory,
+                                            planned_memory)
 
     cfg = load_config("lite")
     r = cfg.residual
@@ -161,8 +162,10 @@ def test_memory_a_config_plans_is_checked_against_the_machine():
     assert planned["residual.hash_log2_table_size"] == HASH_COPIES * r.hash_levels * 2**r.hash_log2_table_size \
         * r.hash_features * 4
     keyframes = 1000 // cfg.mapping.keyframe_every
-    assert planned["mapping.keyframe_pixel_fraction"] == pytest.approx(
-        keyframes * cfg.mapping.keyframe_pixel_fraction * 640 * 480 * KEYFRAME_RAY_BYTES, rel=1e-6)
+    own = keyframes * cfg.mapping.keyframe_pixel_fraction * 640 * 480 * KEYFRAME_RAY_BYTES
+    assert planned["mapping.keyframe_pixel_fraction"] == pytest.approx(own * (1 + ATTACHED_SHARE), rel=1e-6)
+    alone = planned_memory(load_config("lite", overrides=["mapping.attach_frames=false"]), 1000, 640, 480)
+    assert alone["mapping.keyframe_pixel_fraction"] == pytest.approx(own, rel=1e-6)
     total = sum(planned.values())
     check_memory(cfg, 1000, 640, 480, available=int(total / 0.8) + 1)  # fits
     with pytest.raises(UserError) as err:

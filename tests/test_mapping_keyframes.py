@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from taichi_remix.geometry import Intrinsics, make_pose, so3_exp
-from taichi_remix.mapping.keyframes import KeyframeDatabase, concat, sample_frame
+from taichi_remix.mapping.keyframes import (KeyframeDatabase, concat, depth_window, sample_frame,
+                                           unseen_pixels)
 from taichi_remix.pose_store import PoseStore
 
 
@@ -99,3 +100,58 @@ def test_the_pose_store_carries_later_keyframes_and_frames_by_the_latest_correct
                 correction @ tracked[12]]
     np.testing.assert_allclose(final, np.stack(expected), atol=1e-9)
     assert store.frame_indices() == [0, 5, 10]
+
+
+def test_an_attached_frame_adds_what_its_keyframe_did_not_see_and_moves_with_it():
+    store = PoseStore(5)
+    db = KeyframeDatabase(store, 0.5, seed=2)
+    wall = np.full((60, 80), 2.0, np.float32)
+    rgb = np.full((60, 80, 3), 128, np.uint8)
+    key_pose = make_pose(so3_exp(np.array([0.0, 0.3, 0.0])), np.array([1.0, 0.0, 0.5]))
+    db.add(wall, rgb, INTR, store.add(0, key_pose))
+    # the next frame: 4 cm to the right, and a box 30 cm in front of the wall in its left third
+    relative = make_pose(np.eye(3), np.array([0.04, 0.0, 0.0]))
+    depth = wall.copy()
+    depth[20:40, 5:25] = 1.7
+    seen = depth_window(wall, 2)
+    unseen = unseen_pixels(depth, INTR, relative, seen, INTR, tolerance=0.05)
+    box = np.zeros((60, 80), bool)
+    box[20:40, 5:25] = True
+    v, u = np.divmod(unseen, 80)
+    # the box, and the right edge's columns that leave the keyframe's image (4 cm at 2 m: 2 pixels)
+    assert box[v, u].sum() == box.sum()
+    assert set(u[~box[v, u]].tolist()) == {78, 79}
+    assert len(unseen_pixels(wall, INTR, np.eye(4), seen, INTR, 0.05)) == 0  # the keyframe adds nothing new
+    # depth noise is not new: the keyframe read 2.04 and 1.96 m in alternate columns, the frame 1.93 m where
+    # it read 2.04 (11 cm off that pixel, within the truncation of its neighbour's reading)
+    even = np.arange(80) % 2 == 0
+    noisy = np.broadcast_to(np.where(even, 2.04, 1.96), (60, 80)).astype(np.float32)
+    frame_depth = np.broadcast_to(np.where(even, 1.93, 2.0), (60, 80)).astype(np.float32)
+    assert len(unseen_pixels(frame_depth, INTR, np.eye(4), depth_window(noisy, 2), INTR, 0.05)) == 0
+    assert len(unseen_pixels(frame_depth, INTR, np.eye(4), depth_window(noisy, 0), INTR, 0.05)) == 60 * 40
+    kept = db.attach(depth, rgb, INTR, relative, tolerance=0.05)
+    assert kept == round(0.5 * len(unseen)) and db.attached == 1 and len(db) == 1
+    assert db.size == round(0.5 * 60 * 80) + kept
+    dirs, _, _ = db.rays_of(0)
+    assert dirs.shape[0] == round(0.5 * 60 * 80)  # the keyframe's own rays only
+
+    def attached_points():
+        batch = db.sample(4000, torch.Generator().manual_seed(0))
+        p = (batch.origins + batch.directions * batch.depth[:, None]).double().numpy()
+        mine = ~np.isclose(batch.origins.double().numpy(), store.pose(0)[:3, 3], atol=1e-6).all(1)
+        return p[mine], batch.depth[mine].numpy()
+
+    frame_pose = key_pose @ relative
+    p, d = attached_points()
+    assert len(p) > 100 and bool(np.all(np.isclose(d, 1.7) | np.isclose(d, 2.0)))
+    cam = (p - frame_pose[:3, 3]) @ frame_pose[:3, :3]  # back in the attached frame's camera
+    np.testing.assert_allclose(cam[:, 2], d, atol=1e-4)
+    # bundle adjustment moves the keyframe: the attached rays move with it, rigidly
+    moved = make_pose(so3_exp(np.array([0.1, 0.0, -0.2])), np.array([0.0, 1.0, 0.0]))
+    store.correct({0: moved}, 1)
+    p2, d2 = attached_points()
+    cam2 = (p2 - (moved @ relative)[:3, 3]) @ (moved @ relative)[:3, :3]
+    np.testing.assert_allclose(cam2[:, 2], d2, atol=1e-4)
+    u2 = np.round(cam2[:, 0] / cam2[:, 2] * INTR.fx + INTR.cx).astype(int)
+    v2 = np.round(cam2[:, 1] / cam2[:, 2] * INTR.fy + INTR.cy).astype(int)
+    np.testing.assert_allclose(depth[v2, u2], d2, atol=1e-6)

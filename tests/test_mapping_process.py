@@ -56,7 +56,7 @@ class StandInMap:
         time.sleep(0.01)
         return True
 
-    def on_frame(self, frame, map_pose, keyframe):
+    def on_frame(self, frame, map_pose, keyframe, tracked=None):
         self.in_job = True
         try:
             return self._on_frame(frame)

@@ -18,7 +18,7 @@ class SlowMapping:
         self.seen: list[int] = []
         self.fail_at = fail_at
 
-    def on_frame(self, frame, map_pose, keyframe):
+    def on_frame(self, frame, map_pose, keyframe, tracked=None):
         if frame.index == self.fail_at:
             raise RuntimeError("mapping failed")
         if frame.index % 4 == 0:
@@ -90,7 +90,7 @@ def test_while_the_frontend_waits_mapping_may_use_every_thread_and_says_what_it_
         def __init__(self):
             self.idle_seen: list[bool] = []
 
-        def on_frame(self, frame, map_pose, keyframe):
+        def on_frame(self, frame, map_pose, keyframe, tracked=None):
             steps = 12 if frame.index == 0 else 0
             for k in range(steps):
                 self.activity = Activity("warm-up", k, steps)

@@ -155,8 +155,8 @@ class BundleAdjuster(OptimiserState):
         k_amp = float(self.cfg.ba.amplification)
         with section("ba"), torch_threads(self.threads), frozen(self.field.network):
             self.optimizer.zero_grad(set_to_none=True)
-            dirs, depth, rgb, kf = self.keyframes.sample_camera(m.rays_per_step, self.generator)
-            origins, world = to_world(self._poses()[kf], dirs)
+            origins, dirs, depth, rgb, kf = self.keyframes.sample_camera(m.rays_per_step, self.generator)
+            origins, world = to_world(self._poses()[kf], dirs, origins)
             weights = {"w_rgb": m.w_rgb, "w_depth": m.w_depth, "w_sdf": m.w_sdf, "w_fs": m.w_fs,
                        "w_smooth": 0.0}
             with section("forward"):

@@ -1,6 +1,8 @@
 """The mapping schedule of a run: keyframes in, mapping then bundle adjustment, corrections out.
 
-Every keyframe (a frame the frontend fused and the pose store made one) enters the keyframe database.
+Every keyframe (a frame the frontend fused and the pose store made one) enters the keyframe database,
+and every other fused frame is attached to the latest keyframe there (``mapping.attach_frames``: the
+pixels it adds to that keyframe's view, :meth:`~.keyframes.KeyframeDatabase.attach`).
 The first keyframe creates the mixed field and gets ``mapping.warmup_iterations`` mapping steps;
 afterwards every frame whose index is a multiple of ``mapping.map_every`` gets ``mapping.iterations``
 mapping steps, then ``ba.iterations`` BA steps. Between frames the mapping process may run background
@@ -96,20 +98,28 @@ class OnlineMap:
         """Set while the frontend waits for this backend: the next steps use every torch thread instead of
         ``threads`` (on 2 cores a warm-up at 1 thread left the other core idle for minutes)."""
 
-    def on_frame(self, frame, map_pose: np.ndarray, keyframe: int | None = None) -> dict[str, float] | None:
+    def on_frame(self, frame, map_pose: np.ndarray, keyframe: int | None = None,
+                 tracked: np.ndarray | None = None) -> dict[str, float] | None:
         """Take in a fused frame at ``map_pose`` (its tracked pose carried by the correction it was fused
-        with; a keyframe's corrected pose), and, when it is one, the id of its keyframe in the pose store.
+        with; a keyframe's corrected pose), and, when it is one, the id of its keyframe in the pose store;
+        ``tracked``: its tracked pose (None: ``map_pose``, as with known poses), which places a frame
+        attached to its keyframe as the final trajectory does (:meth:`PoseStore.refined`).
         Returns the last step's losses when steps ran."""
         t0 = time.perf_counter()
         try:
-            return self._on_frame(frame, map_pose, keyframe)
+            return self._on_frame(frame, map_pose, keyframe, map_pose if tracked is None else tracked)
         finally:
             self.busy_s += time.perf_counter() - t0
 
-    def _on_frame(self, frame, map_pose, keyframe):
+    def _on_frame(self, frame, map_pose, keyframe, tracked):
         m = self.cfg.mapping
         if keyframe is not None:
             self.keyframes.add(frame.depth, frame.rgb, frame.intrinsics, keyframe)
+        elif m.attach_frames and len(self.keyframes):
+            latest = self.poses.keyframes[len(self.keyframes) - 1]
+            with section("attach"):
+                self.keyframes.attach(frame.depth, frame.rgb, frame.intrinsics,
+                                      invert(latest.tracked) @ tracked, self.cfg.residual.trunc)
         if self.mapper is None:
             if not len(self.keyframes):
                 return None
