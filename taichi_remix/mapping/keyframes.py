@@ -33,7 +33,8 @@ WINDOW = 2
 Kinect noise beyond the truncation made far pixels of every frame look unseen, and the share of them kept
 (the readings that strayed most) cost the deep hall's mixed mesh completion. ``bench/meshes.py`` (tracked)
 with radius 0 / 1 / 2 / 3 / 4: F1 0.920 / 0.934 / 0.933 / 0.927 / 0.929 on the hall (0.926 without
-attached frames), 0.992 / 0.992 / 0.992 / 0.990 / 0.989 on the 3DMatch fixture (0.989)."""
+attached frames), 0.992 / 0.992 / 0.992 / 0.990 / 0.989 on the 3DMatch fixture (0.989). (The float32
+projection of :func:`unseen_pixels` that followed moved the hall's figure at radius 2 to 0.930.)"""
 
 
 @dataclass(frozen=True)
