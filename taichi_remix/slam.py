@@ -417,5 +417,6 @@ class Reconstruction:
         return float(np.clip((self.frontend_s + self.online_map.busy_s - self.wall_s) / shorter, 0.0, 1.0))
 
 
-CHECKPOINT_VERSION = 13
-"""Format of :meth:`Reconstruction.checkpoint` (13: the mapper's and BA's generators as their states)."""
+CHECKPOINT_VERSION = 14
+"""Format of :meth:`Reconstruction.checkpoint` (14: the keyframe database's rays by view, with the frames
+attached to keyframes; 13: the mapper's and BA's generators as their states)."""
