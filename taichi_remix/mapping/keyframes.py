@@ -14,7 +14,8 @@ the field only as one mapping step's current-frame rays. On the real 3DMatch fix
 then learnt from frame 0 alone: 79 % of the reference surface the mixed mesh missed lay over 5 cm in front
 of frame 0's depth and on frames 1's and 2's. A frame between keyframes adds the share of its pixels that
 its keyframe did not see within the field's truncation (:func:`unseen_pixels`): what it adds to the map,
-and no copy of what the keyframe holds (15 % of each fixture frame's pixels).
+and no copy of what the keyframe holds (3 % of each fixture frame's pixels; the attached frames' rays are
+6-18 % of the keyframes' own on the fixture, the Kinect hall and apartment).
 """
 
 from dataclasses import dataclass
