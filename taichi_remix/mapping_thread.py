@@ -79,7 +79,8 @@ class MappingThread:
     def submit(self, frame: Frame, map_pose: np.ndarray, keyframe: int | None, tracked_pose: np.ndarray | None = None,
                on_mapping: Callable[[Activity | None], None] | None = None) -> dict[str, float] | None:
         """Queue a frame (:meth:`OnlineMap.on_frame`'s arguments and its tracked pose); block while the
-        oldest unfinished frame is ``max_lead`` frames behind it. Returns the losses the worker reported since the last call."""
+        oldest unfinished frame is ``max_lead`` frames behind it. Returns the losses the worker reported
+        since the last call."""
         self._raise()
         with self.cond:
             self.pending.append(frame.index)

@@ -1,7 +1,7 @@
 """The mapping schedule of a run: keyframes in, mapping then bundle adjustment, corrections out.
 
 Every keyframe (a frame the frontend fused and the pose store made one) enters the keyframe database,
-and every other fused frame is attached to the latest keyframe there (``mapping.attach_frames``: the
+and each other fused frame is attached to the latest keyframe there (``mapping.attach_frames``: the
 pixels it adds to that keyframe's view, :meth:`~.keyframes.KeyframeDatabase.attach`).
 The first keyframe creates the mixed field and gets ``mapping.warmup_iterations`` mapping steps;
 afterwards every frame whose index is a multiple of ``mapping.map_every`` gets ``mapping.iterations``
