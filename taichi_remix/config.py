@@ -189,9 +189,9 @@ class MappingConfig:
     :class:`~taichi_remix.mapping.keyframes.KeyframeDatabase` for why a fifth)."""
     attach_frames: bool = True
     """Attach each fused frame that is not a keyframe to the latest keyframe: the database keeps the same
-    share of the pixels it adds (those the keyframe did not see within ``residual.trunc``), and they move with the
-    keyframe under bundle adjustment (off: frames between keyframes reach the field only as one mapping
-    step's current-frame rays)."""
+    share of the pixels it adds (those the keyframe did not see within ``residual.trunc``), and they move
+    with the keyframe under bundle adjustment (off: frames between keyframes reach the field only as one
+    mapping step's current-frame rays)."""
     map_every: int = 5
     """Run mapping (and BA) every this many frames (100 in lite)."""
     iterations: int = 5
