@@ -4,7 +4,7 @@ import numpy as np
 
 from scenes import plane_depth
 from taichi_remix.geometry import Intrinsics
-from taichi_remix.mapping.support import supported, view_counts, with_ring
+from taichi_remix.mapping.support import GRAZING_VIEWS, supported, view_counts, with_ring
 from taichi_remix.volume.coarse import depth_range, subsample
 
 INTR = Intrinsics(80.0, 80.0, 39.5, 29.5, 80, 60)
@@ -60,6 +60,22 @@ def test_a_structure_thinner_than_the_reduction_is_supported_through_the_depth_r
     assert supported(point, [(pole, intr, pose)] * 3, 0.05).all()
     in_between = point + [0, 0, 0.5]  # between the pole and the wall: neither surface
     assert not supported(in_between, [(pole, intr, pose)], 0.05).any()
+
+
+def test_a_surface_seen_edge_on_is_supported_where_enough_keyframes_span_it_and_none_sees_through():
+    depth, intr, pose = wall_view()
+    board = depth.copy()
+    board[..., 0] = WALL + 1.0  # the centre pixels graze the board's top and end on a farther wall
+    board[..., 1] = WALL - 0.5  # its front edge
+    board[..., 2] = WALL + 1.0
+    point = np.array([[0.0, 0.0, WALL]])  # on the top, half a metre behind the edge: no end of any range
+    edge_on = (board, intr, pose)
+    counts = view_counts(point, [edge_on] * 3, 0.05)
+    assert counts["spanned"][0] == 3 and counts["near"][0] == counts["near_range"][0] == 0
+    assert supported(point, [edge_on] * GRAZING_VIEWS, 0.05).all()
+    assert not supported(point, [edge_on] * (GRAZING_VIEWS - 1), 0.05).any()
+    past = (depth + 1.0, intr, pose)  # a keyframe that saw the wall behind: the point is in free space
+    assert not supported(point, [edge_on] * GRAZING_VIEWS + [past], 0.05).any()
 
 
 def test_depth_range_keeps_a_structure_thinner_than_the_reduction():

@@ -18,6 +18,10 @@ range, *unknown* when the pixel has no depth. A point is supported when
   observed); or
 - some keyframe sees it near an end of its range (a structure thinner than the reduction) and none
   sees it free or behind; or
+- it lies within the range of :data:`GRAZING_VIEWS` or more keyframes' pixels and none sees it free or
+  behind: a surface seen edge-on. A board top at the cameras' height spans the depths of the pixels that
+  graze it, so no pixel's centre or range end need lie on it (a stray sheet across a depth edge is
+  spanned too, but the keyframes that look past the edge see it free); or
 - it lies in a hole: unknown to some keyframe, free, behind and near in none.
 
 :func:`with_ring` then keeps the faces touching a supported one. Measured by ``bench/meshes.py``
@@ -32,6 +36,12 @@ import numpy as np
 
 from ..geometry import Intrinsics, measured_depth
 
+GRAZING_VIEWS = 3
+"""Keyframes whose depth ranges must span a point seen edge-on (see the module note). ``bench/meshes.py``
+(tracked) on the quick-start room, whose cameras sit at the height of a board's top: completion ratio at
+5 cm 99.349 % without the rule, 99.392 / 99.406 / 99.401 / 99.386 % with 2 / 3 / 4 / 6 views (the fine TSDF
+99.423 %); the Kinect hall 89.039 -> 89.114 % at 3; the Kinect apartment unchanged."""
+
 CHUNK = 1 << 18
 """Points classified at a time (bounded temporaries on large meshes)."""
 
@@ -42,8 +52,9 @@ camera-to-world pose)."""
 
 def view_counts(points: np.ndarray, views: Iterable[View], margin: float) -> dict[str, np.ndarray]:
     """How many ``views`` see each of ``points`` [N, 3] ``near`` the centre depth, ``near_range`` (near
-    either end of the range), ``free``, ``behind`` and ``unknown`` (int32 [N] each; see the module note)."""
-    names = ("near", "near_range", "free", "behind", "unknown")
+    either end of the range), ``spanned`` (within the range, near its ends included), ``free``, ``behind``
+    and ``unknown`` (int32 [N] each; see the module note)."""
+    names = ("near", "near_range", "spanned", "free", "behind", "unknown")
     counts = {k: np.zeros(len(points), np.int32) for k in names}
 
     def near(z: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -57,8 +68,10 @@ def view_counts(points: np.ndarray, views: Iterable[View], margin: float) -> dic
             has = hi > 0
             counts["near"][part] += has & (centre > 0) & near(z, centre)
             counts["near_range"][part] += has & (near(z, lo) | near(z, hi))
-            counts["free"][part] += has & (z < lo - margin)
-            counts["behind"][part] += has & (z > hi + 0.5 * margin)
+            free, behind = has & (z < lo - margin), has & (z > hi + 0.5 * margin)
+            counts["spanned"][part] += has & ~free & ~behind
+            counts["free"][part] += free
+            counts["behind"][part] += behind
             counts["unknown"][part] += inside & ~has
     return counts
 
@@ -67,9 +80,11 @@ def supported(points: np.ndarray, views: Iterable[View], margin: float) -> np.nd
     """[N] bool: the keyframes support the surface points (see the module note)."""
     c = view_counts(points, views, margin)
     observed = (c["near"] > 0) & (c["free"] <= c["near_range"])
-    thin = (c["near_range"] > 0) & (c["free"] == 0) & (c["behind"] == 0)
-    hole = (c["near_range"] == 0) & (c["unknown"] > 0) & (c["free"] == 0) & (c["behind"] == 0)
-    return observed | thin | hole
+    unopposed = (c["free"] == 0) & (c["behind"] == 0)
+    thin = (c["near_range"] > 0) & unopposed
+    grazing = (c["spanned"] >= GRAZING_VIEWS) & unopposed
+    hole = (c["near_range"] == 0) & (c["unknown"] > 0) & unopposed
+    return observed | thin | grazing | hole
 
 
 def with_ring(faces: np.ndarray, keep: np.ndarray) -> np.ndarray:
