@@ -40,7 +40,9 @@ GRAZING_VIEWS = 3
 """Keyframes whose depth ranges must span a point seen edge-on (see the module note). ``bench/meshes.py``
 (tracked) on the quick-start room, whose cameras sit at the height of a board's top: completion ratio at
 5 cm 99.349 % without the rule, 99.392 / 99.406 / 99.401 / 99.386 % with 2 / 3 / 4 / 6 views (the fine TSDF
-99.423 %); the Kinect hall 89.039 -> 89.114 % at 3; the Kinect apartment unchanged."""
+99.423 %); the Kinect hall 89.039 -> 89.114 % at 3; the Kinect apartment unchanged. Not one view: with
+the range in place of its ends in every rule, the real 3DMatch and Replica fixtures lost F1 0.003 and
+0.0002, since there the ranges of edge cells hold mixed pixels and noise, not surfaces."""
 
 CHUNK = 1 << 18
 """Points classified at a time (bounded temporaries on large meshes)."""
