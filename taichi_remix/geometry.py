@@ -105,18 +105,20 @@ def project(points_cam: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.nd
     return np.stack([u, v], axis=-1), z
 
 
-def measured_depth(points: np.ndarray, depth: np.ndarray, pose: np.ndarray, intr: Intrinsics
+def measured_depth(points: np.ndarray, depth: np.ndarray, pose: np.ndarray, intr: Intrinsics, cell: int = 1
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """What a depth image says about world ``points`` [N, 3]: their depth z in the camera at ``pose``
     (camera-to-world), the measured depth at their nearest pixel (0 where missing; [N, C] for an image
-    [H, W, C] of C values per pixel) and whether they project in front of the camera into the image."""
+    [H, W, C] of C values per pixel) and whether they project in front of the camera into the image.
+    ``cell`` > 1: each value of ``depth`` stands for a ``cell`` x ``cell`` block of the camera's pixels
+    (``intr``, full resolution), and a point reads the block its nearest pixel lies in."""
     w2c = invert(pose)
     cam = np.asarray(points, dtype=np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
     z = cam[:, 2]
     front = z > 1e-6
     z_safe = np.where(front, z, 1.0)
-    u = np.round(intr.fx * cam[:, 0] / z_safe + intr.cx).astype(np.int64)
-    v = np.round(intr.fy * cam[:, 1] / z_safe + intr.cy).astype(np.int64)
+    u = np.round(intr.fx * cam[:, 0] / z_safe + intr.cx).astype(np.int64) // cell
+    v = np.round(intr.fy * cam[:, 1] / z_safe + intr.cy).astype(np.int64) // cell
     inside = front & (u >= 0) & (u < depth.shape[1]) & (v >= 0) & (v < depth.shape[0])
     measured = np.zeros((len(z),) + depth.shape[2:])
     measured[inside] = depth[v[inside], u[inside]]

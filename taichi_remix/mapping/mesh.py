@@ -10,9 +10,9 @@ kept the residual from filling the coarse grid's unobserved border cells (on the
 accuracy 1.82 -> 0.65 cm, completion ratio at 5 cm 87.6 -> 99.3 %). Marching cubes (scikit-image) runs
 per chunk; vertices on shared chunk borders are welded; faces whose vertices the keyframes do not
 support (:mod:`.support`: stray sheets in free space, shells behind walls) are dropped, except those
-touching a supported face (one ring of faces: the test sees the keyframes at a quarter of their
-resolution, about 4 cm a pixel at 3 m, so its edges are that uncertain). A band of 0.8 rather than
-0.5 reaches the boards inside a shelf, where the coarse base is deep in its truncation; with the ring,
+within two rings of a supported face (:data:`.support.RINGS`: the test sees the keyframes at a quarter
+of their resolution, about 4 cm a pixel at 3 m, so its edges are that uncertain). A band of 0.8 rather than
+0.5 reaches the boards inside a shelf, where the coarse base is deep in its truncation; with one ring,
 on the quick-start room (``bench/meshes.py``): completion ratio at 5 cm 98.8 -> 99.2 %, F1 0.994 ->
 0.996, accuracy 0.55 -> 0.57 cm (the fine TSDF: 99.4 %, 0.997, 0.55 cm). Vertex colours
 come from the field's colour branch, normals from its gradient (towards free space). The coarse-only
@@ -31,10 +31,11 @@ from skimage.measure import marching_cubes
 
 from ..geometry import Intrinsics, pixel_rays
 from ..nn.render import composite, render_weights, sample_depths
+from ..volume.coarse import cell_camera
 from ..volume.layout import BLOCK
 from ..volume.mesh import Mesh, assemble, cube_observed
 from .field import MixedField, torch_threads
-from .support import View, supported, with_ring
+from .support import RINGS, View, supported, with_ring
 
 BRICK = 8
 """Grid cells per brick edge."""
@@ -81,11 +82,12 @@ def _eval_grid(field: MixedField, points: np.ndarray, batch: int) -> tuple[np.nd
 
 def keyframe_views(field: MixedField) -> list[View]:
     """The views of :func:`.support.supported`: every keyframe the field's coarse grid holds (reduced,
-    at the latest corrected pose), its centre depth and depth range stacked per pixel."""
+    at the latest corrected pose), its centre depth and depth range stacked per cell of its pixels."""
     if field.coarse is None:
         return []
-    return [(np.concatenate([f.depth[..., None], f.depth_range.astype(np.float32)], -1), f.intrinsics, f.pose)
-            for f in field.coarse.frames.values()]
+    k = field.coarse.downsample
+    return [View(np.concatenate([f.depth[..., None], f.depth_range.astype(np.float32)], -1),
+                 cell_camera(f.intrinsics, k), f.pose, k) for f in field.coarse.frames.values()]
 
 
 def active_bricks(field: MixedField, spacing: float, band: float) -> np.ndarray:
@@ -121,7 +123,7 @@ def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.8, batc
         threads: torch threads while meshing (None: unchanged).
         support: keep only the faces the keyframes support (:func:`.support.supported`, with the
             field's truncation as the margin: the band where the TSDF loss reached the network) and
-            the faces touching them; False keeps every face (for studies).
+            the faces within :data:`.support.RINGS` rings of them; False keeps every face (for studies).
     """
     with torch_threads(threads):
         mesh = _mixed_mesh(field, spacing, band, batch)
@@ -129,7 +131,7 @@ def mixed_mesh(field: MixedField, spacing: float = 0.02, band: float = 0.8, batc
             views = keyframe_views(field)
             if views:
                 ok = supported(mesh.vertices, views, field.trunc)
-                mesh = mesh.subset(with_ring(mesh.faces, ok[mesh.faces].all(1)))
+                mesh = mesh.subset(with_ring(mesh.faces, ok[mesh.faces].all(1), RINGS))
         if with_color and len(mesh.vertices):
             mesh = Mesh(mesh.vertices, mesh.faces, _vertex_colors(field, mesh.vertices, batch), mesh.normals)
         return mesh

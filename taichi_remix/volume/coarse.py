@@ -33,6 +33,13 @@ def subsample(depth: np.ndarray, rgb: np.ndarray, intr: Intrinsics, k: int) -> t
     return d, c, sub
 
 
+def cell_camera(sub: Intrinsics, k: int) -> Intrinsics:
+    """The camera :func:`subsample` reduced to ``sub``, cut to whole ``k`` x ``k`` cells (those of
+    :func:`depth_range`): its pixel ``(u, v)`` lies in the cell ``(u // k, v // k)``."""
+    o = k // 2
+    return Intrinsics(sub.fx * k, sub.fy * k, sub.cx * k + o, sub.cy * k + o, sub.width * k, sub.height * k)
+
+
 def depth_range(depth: np.ndarray, k: int, shape: tuple[int, int]) -> np.ndarray:
     """[h, w, 2] float16 least and greatest valid depth of each ``k`` x ``k`` cell of ``depth`` (the cells
     of :func:`subsample`, ``shape`` = its (h, w)); 0 where a cell has no valid depth."""
