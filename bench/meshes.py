@@ -55,7 +55,7 @@ def run(seq_path: str, poses: str, preset: str, overrides: list[str]):
 
 
 HEADER = (f"{'sequence':34s} {'poses':7s} {'mesh':16s} {'acc cm':>7s} {'comp cm':>7s} {'ratio5 %':>8s} "
-          f"{'F1':>6s} {'black %':>7s} {'faces':>8s} {'MiB':>6s}")
+          f"{'F1':>7s} {'black %':>7s} {'faces':>8s} {'MiB':>6s}")
 
 
 def main() -> None:
@@ -115,7 +115,7 @@ def measure(seq_path: str, poses: str, preset: str, overrides: list[str]) -> Non
         m = compare_surfaces(tm, truth, views, seq.intrinsics).metrics
         black = 100 * float(np.mean(np.all(mesh.colors < 1e-3, axis=1))) if mesh.colors is not None else 0.0
         print(f"{name:34s} {poses:7s} {label:16s} {100 * m.accuracy:7.2f} {100 * m.completion:7.2f} "
-              f"{100 * m.completion_ratio_5cm:8.3f} {m.f1:6.4f} {black:7.2f} {len(mesh.faces):8d} "
+              f"{100 * m.completion_ratio_5cm:8.3f} {m.f1:7.5f} {black:7.2f} {len(mesh.faces):8d} "
               f"{nbytes / 2**20:6.1f}", flush=True)
     line = f"{name:34s} {poses:7s} run {seconds:.0f} s"
     if poses == "tracked":
