@@ -57,6 +57,7 @@ Replica (4 frames) 0.99991 / 0.99992 / 0.99987, 3DMatch (3 real frames, 640 x 48
 CHUNK = 1 << 18
 """Points classified at a time (bounded temporaries on large meshes)."""
 
+
 class View(NamedTuple):
     """What one keyframe saw, as the support test reads it."""
 
@@ -68,6 +69,7 @@ class View(NamedTuple):
     pose: np.ndarray
     """Camera-to-world."""
     cell: int = 1
+    """Pixels per side of a cell (1: ``depth`` is the full-resolution image)."""
 
 
 def view_counts(points: np.ndarray, views: Iterable[View], margin: float) -> dict[str, np.ndarray]:
